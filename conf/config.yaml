@@ -1,0 +1,33 @@
+# quadtorch: top-level configuration. Every physical constant and hyperparameter lives in the
+# YAML files of the groups below; `python train.py key=value` overrides any of them.
+defaults:
+  - quadrotor: example
+  - camera: example
+  - task: hover
+  - obs: state
+  - algo: bptt
+  # obs-specific settings of the algorithm (network width, learning rate, ...)
+  - algo_obs: ${algo}_${obs}
+  - eval: default
+  - _self_
+
+seed: 0
+device: cpu            # cpu | cuda | cuda:N
+dtype: float32         # float32 | float64
+num_envs: 100          # parallel environments
+iterations: 300        # training iterations (BPTT: one rollout + one gradient step each)
+compile: true          # torch.compile the simulator step (and policy)
+threads: null          # torch.set_num_threads; null keeps torch's default
+resume: null           # path of a checkpoint to continue from
+checkpoint_every: 50   # iterations between checkpoints (the last one is always written)
+export: true           # export the trained policy (TorchScript, observation scaling inside)
+progress: true         # progress bar
+
+hydra:
+  run:
+    dir: outputs/${algo.name}_${obs.type}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${algo.name}_${obs.type}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_seed${seed}
+  job:
+    chdir: false

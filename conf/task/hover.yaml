@@ -1,0 +1,49 @@
+# Hover / recovery task of the reference specification (SPEC.md, "Hover task", "Reward").
+name: hover
+dt: 0.02                 # policy period, s (50 Hz)
+sim_dt: 0.001            # full-model integration step, s (1 kHz)
+episode_steps: 150       # training episode, 3 s
+delay: null              # command delay in s; null takes obs.delay (0.03 state, 0.05 features)
+randomize: true          # per-episode domain randomisation of thrust and drag
+randomization:
+  thrust_scale: [0.95, 1.05]
+  drag_scale: [0.5, 1.5]  # per axis
+box_low: [-5.0, -5.0, 0.0]
+box_high: [5.0, 5.0, 3.0]
+goal: [0.0, 0.0, 1.0]
+init: default            # initial distribution of training episodes: default | throw
+init_distributions:
+  default:
+    margin: 0.5          # p ~ U(box shrunk by margin)
+    tilt_scale: 0.1      # roll, pitch ~ tilt_scale * U(-pi, pi)
+    vel_std: 0.1
+    omega_std: 0.1
+  throw:
+    margin: 0.5
+    tilt_scale: 0.3
+    vel_std: 2.0
+    omega_std: 2.0
+action:
+  rate_limits: [6.0, 6.0, 4.0]  # rad/s, body rates
+  # collective thrust bounds are derived from the vehicle: [4 f_min/m, 4 f_max/m]
+obs_velocity_bound: 10.0        # m/s, velocity scaling of the state observation
+feature_frames: 5               # current + 4 previous frames in the feature observation
+action_history: 3               # last actions in the observation
+features:                       # ground points (x, y), z = 0
+  - [0.5, 0.5]
+  - [0.5, -0.5]
+  - [-0.5, -0.5]
+  - [-0.5, 0.5]
+  - [-0.5, 0.0]
+  - [0.0, 0.5]
+  - [0.5, 0.0]
+reward:
+  position: 0.2
+  position_scale: 5.0
+  velocity: 0.1
+  body_rate: 0.1
+  action: 0.5
+  action_change: 0.01
+  huber_delta: 1.0
+  crash_penalty: true     # crash adds step cost x time left (no gradient)
+check_finite: true        # raise on NaN/Inf actions (one host sync per step)

@@ -1,0 +1,92 @@
+"""Locate and compose the Hydra configuration (``conf/``) outside of ``train.py``."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from quadtorch.errors import ConfigError
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def config_dir() -> Path:
+    """The ``conf/`` folder: ``$QUADTORCH_CONF`` or the one beside the package (editable install)."""
+    env = os.environ.get("QUADTORCH_CONF")
+    candidates = [Path(env)] if env else []
+    candidates.append(Path(__file__).resolve().parent.parent / "conf")
+    for c in candidates:
+        if (c / "config.yaml").is_file():
+            return c
+    raise FileNotFoundError(
+        "quadtorch could not find its conf/ folder; install the package in editable mode "
+        "(pip install -e .) or set QUADTORCH_CONF to the folder holding config.yaml")
+
+
+def load_config(overrides: Iterable[str] = (), config_name: str = "config") -> DictConfig:
+    """Compose ``conf/<config_name>.yaml`` with Hydra overrides (``["obs=features", "seed=3"]``)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    gh = GlobalHydra.instance()
+    if gh.is_initialized():
+        return compose(config_name=config_name, overrides=list(overrides))
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        return compose(config_name=config_name, overrides=list(overrides))
+
+
+def group_config(group: str, name: str) -> DictConfig:
+    """One YAML of a config group, e.g. ``group_config("quadrotor", "example")``."""
+    path = config_dir() / group / f"{name}.yaml"
+    if not path.is_file():
+        options = sorted(p.stem for p in (config_dir() / group).glob("*.yaml"))
+        raise ConfigError(group, f"no config {name!r}; available: {options}")
+    return OmegaConf.load(path)
+
+
+def resolve_dtype(name: str | torch.dtype) -> torch.dtype:
+    if isinstance(name, torch.dtype):
+        if name in _DTYPES.values():
+            return name
+        raise ConfigError("dtype", f"must be float32 or float64, got {name}")
+    if name not in _DTYPES:
+        raise ConfigError("dtype", f"must be one of {sorted(_DTYPES)}, got {name!r}")
+    return _DTYPES[name]
+
+
+def resolve_device(name: str | torch.device) -> torch.device:
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ConfigError("device", f"not a torch device: {name!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device", f"{name!r} requested but CUDA is not available on this machine")
+    return dev
+
+
+def as_container(cfg: Mapping[str, Any] | DictConfig) -> dict:
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    return dict(cfg)
+
+
+def make_task(cfg: DictConfig, num_envs: int | None = None, grad: str | None = None, **kwargs):
+    """A :class:`~quadtorch.tasks.HoverTask` from a composed config."""
+    from quadtorch.tasks import HoverTask
+
+    task_cfg = as_container(cfg.task)
+    options = dict(
+        num_envs=int(cfg.num_envs if num_envs is None else num_envs),
+        obs=cfg.obs.type,
+        grad=grad if grad is not None else cfg.get("grad", "simple"),
+        device=resolve_device(cfg.device),
+        dtype=resolve_dtype(cfg.dtype),
+        seed=int(cfg.seed),
+        delay=task_cfg.get("delay") if task_cfg.get("delay") is not None else cfg.obs.delay,
+        compile=bool(cfg.get("compile", False)),
+    )
+    options.update(kwargs)
+    return HoverTask(task_cfg, as_container(cfg.quadrotor), as_container(cfg.camera), **options)

@@ -1,0 +1,51 @@
+"""The control-step dynamics used by tasks: full model forward, chosen gradient mode."""
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from quadtorch.dynamics.delay import DelaySchedule
+from quadtorch.dynamics.full import QuadState, full_interval
+from quadtorch.dynamics.params import QuadrotorParams
+from quadtorch.dynamics.surrogate import surrogate_step
+from quadtorch.errors import ConfigError
+
+GradMode = Literal["simple", "full", "none"]
+GRAD_MODES = ("simple", "full", "none")
+
+
+def check_grad_mode(grad: str, key: str = "grad") -> str:
+    if grad not in GRAD_MODES:
+        raise ConfigError(key, f"must be one of {GRAD_MODES}, got {grad!r}")
+    return grad
+
+
+class QuadrotorDynamics:
+    """One policy step of the full model with a command delay and a gradient mode.
+
+    * ``simple``: full model forward, simple-model Jacobians backward (:class:`SurrogateStep`);
+    * ``full``: autograd through every 1 ms integration step;
+    * ``none``: no graph at all.
+    """
+
+    def __init__(self, params: QuadrotorParams, schedule: DelaySchedule, grad: GradMode = "simple"):
+        self.params = params
+        self.schedule = schedule
+        self.grad = check_grad_mode(grad)
+
+    def step(self, state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor) -> QuadState:
+        """``commands``: ``[N, K, 4]``, the delayed command of each sub-interval of the schedule."""
+        P, sched = self.params, self.schedule
+        if self.grad == "simple":
+            return surrogate_step(state, commands, thrust_scale, drag_scale, P, sched.substeps, sched.sim_dt)
+        if self.grad == "none":
+            with torch.no_grad():
+                return self._full(state.detach(), commands.detach(), thrust_scale, drag_scale)
+        return self._full(state, commands, thrust_scale, drag_scale)
+
+    def _full(self, state, commands, thrust_scale, drag_scale) -> QuadState:
+        for k, n in enumerate(self.schedule.substeps):
+            state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, self.params, self.schedule.sim_dt)
+        return state

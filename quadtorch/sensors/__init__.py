@@ -1,0 +1,4 @@
+"""Sensors: the differentiable double-sphere camera."""
+from quadtorch.sensors.camera import DoubleSphereCamera
+
+__all__ = ["DoubleSphereCamera"]

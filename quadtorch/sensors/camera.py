@@ -1,0 +1,89 @@
+"""Differentiable double-sphere camera (Usenko, Demmel, Cremers, 3DV 2018).
+
+Projects world points into a camera mounted at the body origin. Every pose gives finite
+pixel coordinates and finite gradients: invalid projections (behind the camera, outside the
+valid double-sphere cone or outside the image) are replaced by ``invalid_value`` and take no
+gradient, and the divisions are guarded so that neither branch of a ``torch.where`` sees NaN.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import torch
+from torch import Tensor
+
+from quadtorch.errors import ConfigError
+
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class DoubleSphereCamera:
+    xi: float
+    alpha: float
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    R_cam_body: Tensor          # [3, 3]
+    invalid_value: float = -1.0
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any], device="cpu", dtype=torch.float32, prefix: str = "camera"):
+        for key in ("xi", "alpha", "fx", "fy", "cx", "cy", "width", "height", "R_cam_body"):
+            if key not in cfg:
+                raise ConfigError(f"{prefix}.{key}", "missing")
+        alpha = float(cfg["alpha"])
+        if not 0.0 <= alpha <= 1.0:
+            raise ConfigError(f"{prefix}.alpha", f"must lie in [0, 1], got {alpha}")
+        for key in ("fx", "fy", "width", "height"):
+            if not float(cfg[key]) > 0:
+                raise ConfigError(f"{prefix}.{key}", f"must be positive, got {cfg[key]!r}")
+        R = torch.tensor([[float(x) for x in row] for row in cfg["R_cam_body"]], dtype=torch.float64)
+        if R.shape != (3, 3) or not torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-9) \
+                or abs(torch.linalg.det(R).item() - 1.0) > 1e-9:
+            raise ConfigError(f"{prefix}.R_cam_body", "must be a 3x3 rotation matrix")
+        return cls(float(cfg["xi"]), alpha, float(cfg["fx"]), float(cfg["fy"]), float(cfg["cx"]), float(cfg["cy"]),
+                   int(cfg["width"]), int(cfg["height"]), R.to(device=device, dtype=dtype),
+                   float(cfg.get("invalid_value", -1.0)))
+
+    @property
+    def _w2(self) -> float:
+        a = self.alpha
+        w1 = a / (1.0 - a) if a <= 0.5 else (1.0 - a) / a
+        return (w1 + self.xi) / math.sqrt(2.0 * w1 * self.xi + self.xi ** 2 + 1.0)
+
+    def project_camera(self, X: Tensor) -> tuple[Tensor, Tensor]:
+        """Pixel coordinates ``[..., 2]`` and validity ``[...]`` of camera-frame points ``[..., 3]``."""
+        x, y, z = X.unbind(-1)
+        d1 = torch.sqrt(torch.clamp(x * x + y * y + z * z, min=_EPS))
+        zs = self.xi * d1 + z
+        d2 = torch.sqrt(torch.clamp(x * x + y * y + zs * zs, min=_EPS))
+        den = self.alpha * d2 + (1.0 - self.alpha) * zs
+        valid = (z > 0) & (z > -self._w2 * d1) & (den > _EPS)
+        den_safe = torch.where(valid, den, torch.ones_like(den))
+        u = self.fx * x / den_safe + self.cx
+        v = self.fy * y / den_safe + self.cy
+        valid = valid & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
+        return torch.stack((u, v), dim=-1), valid
+
+    def world_to_camera(self, points: Tensor, p: Tensor, R: Tensor) -> Tensor:
+        """``R_CB R^T (P - p)`` for world points ``[M, 3]`` and poses ``[N, 3]``, ``[N, 3, 3]``: ``[N, M, 3]``."""
+        d = points.unsqueeze(0) - p.unsqueeze(-2)                          # [N, M, 3]
+        M = torch.matmul(self.R_cam_body, R.transpose(-1, -2))             # [N, 3, 3] world -> camera
+        return (M.unsqueeze(-3) * d.unsqueeze(-2)).sum(-1)
+
+    def normalized(self, uv: Tensor, valid: Tensor) -> Tensor:
+        """Pixels to ``[-1, 1]`` by the image size; invalid points get ``invalid_value``."""
+        size = torch.tensor([self.width, self.height], dtype=uv.dtype, device=uv.device)
+        n = uv / size * 2.0 - 1.0
+        return torch.where(valid.unsqueeze(-1), n, torch.full_like(n, self.invalid_value))
+
+    def observe(self, points: Tensor, p: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
+        """Normalised coordinates ``[N, M, 2]`` and validity ``[N, M]`` of world points seen from poses."""
+        uv, valid = self.project_camera(self.world_to_camera(points, p, R))
+        return self.normalized(uv, valid), valid

@@ -1,0 +1,383 @@
+"""Hover / recovery task: reset distributions, observations, reward, termination.
+
+:class:`HoverTask` is the batched simulator the trainers and the torchrl adapter build on. It
+holds the state of ``num_envs`` vehicles as tensors and advances all of them with one call to
+:meth:`HoverTask.step`. The step itself is a pure function of tensors (:meth:`HoverTask.step_core`),
+so it can be wrapped by ``torch.compile`` (``compile=True``); random numbers for resets are drawn
+outside it from the task's seeded ``torch.Generator``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, NamedTuple
+
+import torch
+from torch import Tensor
+
+from quadtorch.dynamics import QuadrotorDynamics, QuadrotorParams, QuadState, delay_schedule
+from quadtorch.dynamics.model import check_grad_mode
+from quadtorch.errors import ConfigError, NonFiniteError
+from quadtorch.sensors import DoubleSphereCamera
+from quadtorch.tasks.reward import HoverReward
+from quadtorch.utils.rotations import euler_zyx_to_matrix
+
+OBS_MODES = ("state", "features")
+INIT_MODES = ("default", "throw")
+# random numbers per environment and reset: p (3), yaw/pitch/roll (3), thrust (1), drag (3) uniform;
+# v (3), omega (3) normal
+_N_UNIFORM = 10
+_N_NORMAL = 6
+
+
+class TaskState(NamedTuple):
+    """Everything that evolves in the hover task, batched over environments."""
+
+    quad: QuadState
+    u_hist: Tensor        # [N, H, 4] past actions, u_hist[:, j] = action issued j + 1 steps ago
+    features: Tensor      # [N, F, M, 2] normalised feature coordinates, newest first (F = 0 for state obs)
+    t: Tensor             # [N] steps since the episode began
+    thrust_scale: Tensor  # [N, 1]
+    drag_scale: Tensor    # [N, 3]
+
+
+class StepOutput(NamedTuple):
+    obs: Tensor           # [N, obs_dim] observation after the step (after the reset where done)
+    reward: Tensor        # [N] dt * r_t (+ crash cost), differentiable
+    terminated: Tensor    # [N] bool, crashed
+    truncated: Tensor     # [N] bool, episode length reached without a crash
+    next_quad: QuadState  # state reached by the step, before any automatic reset
+
+
+@dataclass(frozen=True)
+class InitDistribution:
+    margin: float
+    tilt_scale: float
+    vel_std: float
+    omega_std: float
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any], prefix: str) -> "InitDistribution":
+        vals = {}
+        for key in cls.__dataclass_fields__:
+            if key not in cfg:
+                raise ConfigError(f"{prefix}.{key}", "missing")
+            v = cfg[key]
+            if not isinstance(v, (int, float)) or v < 0:
+                raise ConfigError(f"{prefix}.{key}", f"must be a non-negative number, got {v!r}")
+            vals[key] = float(v)
+        return cls(**vals)
+
+
+def _floats(cfg: Mapping[str, Any], key: str, length: int, prefix: str = "task") -> list[float]:
+    try:
+        vals = [float(x) for x in cfg[key]]
+    except (TypeError, KeyError):
+        raise ConfigError(f"{prefix}.{key}", f"must be a list of {length} numbers, got {cfg.get(key)!r}") from None
+    if len(vals) != length:
+        raise ConfigError(f"{prefix}.{key}", f"must have {length} entries, got {len(vals)}")
+    return vals
+
+
+class HoverTask:
+    """Batched hover task on the full quadrotor model.
+
+    Args:
+        task_cfg: the ``task`` config (``conf/task/hover.yaml``).
+        quad_cfg: the ``quadrotor`` config (``conf/quadrotor/*.yaml``).
+        camera_cfg: the ``camera`` config (needed for ``obs="features"``).
+        num_envs: number of environments ``N``.
+        obs: ``"state"`` (27 values) or ``"features"`` (82 values).
+        grad: ``"simple"`` (surrogate gradients), ``"full"`` (autodiff through the 1 kHz model) or
+            ``"none"``.
+        delay: command delay in seconds; ``None`` takes ``task_cfg.delay``.
+        randomize: per-episode domain randomisation; ``None`` takes ``task_cfg.randomize``.
+        compile: wrap the step in ``torch.compile``.
+    """
+
+    def __init__(self, task_cfg: Mapping[str, Any], quad_cfg: Mapping[str, Any], camera_cfg: Mapping[str, Any] | None,
+                 num_envs: int, obs: str = "state", grad: str = "simple", device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32, seed: int = 0, delay: float | None = None,
+                 randomize: bool | None = None, compile: bool = False):
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
+            raise ConfigError("num_envs", f"must be a positive integer, got {num_envs!r}")
+        if obs not in OBS_MODES:
+            raise ConfigError("obs", f"must be one of {OBS_MODES}, got {obs!r}")
+        check_grad_mode(grad)
+        if dtype not in (torch.float32, torch.float64):
+            raise ConfigError("dtype", f"must be torch.float32 or torch.float64, got {dtype!r}")
+        self.num_envs = num_envs
+        self.obs_mode = obs
+        self.device = torch.device(device)
+        self.dtype = dtype
+        t = dict(device=self.device, dtype=dtype)
+
+        self.params = QuadrotorParams.from_config(quad_cfg, device=self.device, dtype=dtype)
+        self.dt = float(task_cfg["dt"])
+        self.sim_dt = float(task_cfg["sim_dt"])
+        delay = task_cfg.get("delay") if delay is None else delay
+        if delay is None:
+            raise ConfigError("task.delay", "no command delay given (set task.delay or obs.delay)")
+        self.delay = float(delay)
+        self.schedule = delay_schedule(self.delay, self.dt, self.sim_dt)
+        self.dynamics = QuadrotorDynamics(self.params, self.schedule, grad)
+        self.episode_steps = int(task_cfg["episode_steps"])
+        if self.episode_steps < 1:
+            raise ConfigError("task.episode_steps", f"must be positive, got {self.episode_steps}")
+        self.randomize = bool(task_cfg["randomize"] if randomize is None else randomize)
+        rnd = task_cfg["randomization"]
+        self.thrust_range = _floats(rnd, "thrust_scale", 2, "task.randomization")
+        self.drag_range = _floats(rnd, "drag_scale", 2, "task.randomization")
+        for key, (lo, hi) in (("thrust_scale", self.thrust_range), ("drag_scale", self.drag_range)):
+            if not 0 <= lo <= hi:
+                raise ConfigError(f"task.randomization.{key}", f"must be [low, high] with 0 <= low <= high, got {[lo, hi]}")
+        self.box_low = torch.tensor(_floats(task_cfg, "box_low", 3), **t)
+        self.box_high = torch.tensor(_floats(task_cfg, "box_high", 3), **t)
+        if not bool((self.box_high > self.box_low).all()):
+            raise ConfigError("task.box_high", "must exceed task.box_low on every axis")
+        self.goal = torch.tensor(_floats(task_cfg, "goal", 3), **t)
+        if not bool(((self.goal > self.box_low) & (self.goal < self.box_high)).all()):
+            raise ConfigError("task.goal", "must lie inside the world box")
+        init = task_cfg["init"]
+        if init not in INIT_MODES:
+            raise ConfigError("task.init", f"must be one of {INIT_MODES}, got {init!r}")
+        self.init = init
+        self.init_distributions = {
+            name: InitDistribution.from_config(task_cfg["init_distributions"][name], f"task.init_distributions.{name}")
+            for name in INIT_MODES
+        }
+        for name, dist in self.init_distributions.items():
+            if not bool((self.box_high - self.box_low > 2 * dist.margin).all()):
+                raise ConfigError(f"task.init_distributions.{name}.margin", "leaves no room inside the world box")
+        self.reward_fn = HoverReward.from_config(task_cfg["reward"])
+        self.check_finite = bool(task_cfg.get("check_finite", True))
+
+        # action bounds [c, wx, wy, wz]
+        c_lo, c_hi = self.params.collective_thrust_bounds
+        rates = _floats(task_cfg["action"], "rate_limits", 3, "task.action")
+        if any(r <= 0 for r in rates):
+            raise ConfigError("task.action.rate_limits", f"must be positive, got {rates}")
+        self.action_low = torch.tensor([c_lo] + [-r for r in rates], **t)
+        self.action_high = torch.tensor([c_hi] + rates, **t)
+        self.u_hover = torch.tensor([self.params.gravity, 0.0, 0.0, 0.0], **t)
+        self.v_bound = float(task_cfg["obs_velocity_bound"])
+        self.n_actions_obs = int(task_cfg["action_history"])
+        self.history = max(self.schedule.history, self.n_actions_obs, 1)
+
+        feats = task_cfg["features"]
+        self.feature_points = torch.tensor([[float(x), float(y), 0.0] for x, y in feats], **t)
+        self.n_frames = int(task_cfg["feature_frames"]) if obs == "features" else 0
+        if obs == "features":
+            if camera_cfg is None:
+                raise ConfigError("camera", "obs='features' needs a camera config")
+            if self.n_frames < 1:
+                raise ConfigError("task.feature_frames", f"must be positive, got {self.n_frames}")
+            self.camera = DoubleSphereCamera.from_config(camera_cfg, device=self.device, dtype=dtype)
+        else:
+            self.camera = DoubleSphereCamera.from_config(camera_cfg, device=self.device, dtype=dtype) \
+                if camera_cfg is not None else None
+        if obs == "state":
+            self.obs_dim = 3 + 9 + 3 + 4 * self.n_actions_obs
+        else:
+            self.obs_dim = self.n_frames * self.feature_points.shape[0] * 2 + 4 * self.n_actions_obs
+
+        self.generator = torch.Generator(device=self.device)
+        self.seed(seed)
+        self._compiled = bool(compile)
+        self._step_fn = torch.compile(self.step_core, dynamic=False) if compile else self.step_core
+        self._sample_fn = torch.compile(self._reset_from_noise, dynamic=False) if compile else self._reset_from_noise
+        self.state: TaskState = self.reset()
+
+    # ------------------------------------------------------------------ set-up helpers
+    @property
+    def grad(self) -> str:
+        return self.dynamics.grad
+
+    @grad.setter
+    def grad(self, mode: str) -> None:
+        self.dynamics.grad = check_grad_mode(mode)
+
+    def seed(self, seed: int) -> None:
+        self.generator.manual_seed(int(seed))
+
+    @property
+    def hover_motor_speed(self) -> float:
+        return self.params.hover_motor_speed
+
+    # ------------------------------------------------------------------ reset
+    def _draw_noise(self, n: int) -> tuple[Tensor, Tensor]:
+        u = torch.rand(n, _N_UNIFORM, generator=self.generator, device=self.device, dtype=self.dtype)
+        g = torch.randn(n, _N_NORMAL, generator=self.generator, device=self.device, dtype=self.dtype)
+        return u, g
+
+    def _reset_from_noise(self, uniform: Tensor, normal: Tensor, dist: InitDistribution) -> TaskState:
+        """Initial states from uniform ``[N, 10]`` and normal ``[N, 6]`` noise."""
+        n = uniform.shape[0]
+        t = dict(device=self.device, dtype=self.dtype)
+        lo = self.box_low + dist.margin
+        hi = self.box_high - dist.margin
+        p = lo + (hi - lo) * uniform[:, 0:3]
+        yaw = math.pi * (2.0 * uniform[:, 3] - 1.0)
+        pitch = dist.tilt_scale * math.pi * (2.0 * uniform[:, 4] - 1.0)
+        roll = dist.tilt_scale * math.pi * (2.0 * uniform[:, 5] - 1.0)
+        R = euler_zyx_to_matrix(yaw, pitch, roll)
+        v = dist.vel_std * normal[:, 0:3]
+        omega = dist.omega_std * normal[:, 3:6]
+        if self.randomize:
+            tlo, thi = self.thrust_range
+            dlo, dhi = self.drag_range
+            thrust_scale = tlo + (thi - tlo) * uniform[:, 6:7]
+            drag_scale = dlo + (dhi - dlo) * uniform[:, 7:10]
+        else:
+            thrust_scale = torch.ones(n, 1, **t)
+            drag_scale = torch.ones(n, 3, **t)
+        return self._initial_state(p, R, v, omega, thrust_scale, drag_scale)
+
+    def _initial_state(self, p, R, v, omega, thrust_scale, drag_scale) -> TaskState:
+        n = p.shape[0]
+        t = dict(device=self.device, dtype=self.dtype)
+        motor = torch.full((n, 4), self.params.hover_motor_speed, **t)
+        quad = QuadState(p, R, v, omega, motor, torch.zeros(n, 3, **t))
+        u_hist = self.u_hover.expand(n, self.history, 4).clone()
+        if self.n_frames:
+            frame, _ = self.camera.observe(self.feature_points, p, R)
+            features = frame.unsqueeze(1).expand(n, self.n_frames, *frame.shape[1:]).clone()
+        else:
+            features = torch.zeros(n, 0, self.feature_points.shape[0], 2, **t)
+        return TaskState(quad, u_hist, features, torch.zeros(n, dtype=torch.long, device=self.device),
+                         thrust_scale, drag_scale)
+
+    def sample_initial(self, n: int | None = None, init: str | None = None) -> TaskState:
+        """Draw ``n`` initial states from the ``init`` distribution (default: the task's)."""
+        init = self.init if init is None else init
+        if init not in INIT_MODES:
+            raise ConfigError("init", f"must be one of {INIT_MODES}, got {init!r}")
+        uniform, normal = self._draw_noise(self.num_envs if n is None else n)
+        return self._sample_fn(uniform, normal, self.init_distributions[init])
+
+    def state_from(self, p: Tensor, R: Tensor, v: Tensor | None = None, omega: Tensor | None = None) -> TaskState:
+        """A task state from given poses (and velocities), without randomisation (nominal vehicle)."""
+        t = dict(device=self.device, dtype=self.dtype)
+        p = torch.as_tensor(p, **t)
+        R = torch.as_tensor(R, **t)
+        n = p.shape[0]
+        v = torch.zeros(n, 3, **t) if v is None else torch.as_tensor(v, **t)
+        omega = torch.zeros(n, 3, **t) if omega is None else torch.as_tensor(omega, **t)
+        for name, x, shape in (("p", p, (n, 3)), ("R", R, (n, 3, 3)), ("v", v, (n, 3)), ("omega", omega, (n, 3))):
+            if tuple(x.shape) != shape:
+                raise ValueError(f"{name}: expected shape {list(shape)}, got {list(x.shape)}")
+            if not bool(torch.isfinite(x).all()):
+                raise NonFiniteError(f"{name}: reset state contains NaN or Inf")
+        eye = torch.eye(3, **t)
+        if not bool(torch.allclose(R @ R.transpose(-1, -2), eye.expand_as(R), atol=1e-4)):
+            raise ValueError("R: reset attitudes must be rotation matrices (R R^T = I)")
+        return self._initial_state(p, R, v, omega, torch.ones(n, 1, **t), torch.ones(n, 3, **t))
+
+    def reset(self, mask: Tensor | None = None, state: TaskState | None = None, init: str | None = None) -> TaskState:
+        """Reset the environments where ``mask`` is true (all when ``None``).
+
+        ``state`` gives the states to start from (``[N, ...]``, only the masked rows are used);
+        otherwise they are drawn from the ``init`` distribution. Rows outside the mask keep their
+        values and their autograd history.
+        """
+        fresh = self.sample_initial(init=init) if state is None else state
+        if mask is None:
+            self.state = fresh
+        else:
+            self.state = merge_states(mask, fresh, self.state)
+        return self.state
+
+    # ------------------------------------------------------------------ observation
+    def scale_actions(self, u: Tensor) -> Tensor:
+        return 2.0 * (u - self.action_low) / (self.action_high - self.action_low) - 1.0
+
+    def observe(self, state: TaskState) -> Tensor:
+        """Observation ``[N, obs_dim]`` of a task state (differentiable)."""
+        n = state.t.shape[0]
+        actions = self.scale_actions(state.u_hist[:, : self.n_actions_obs]).reshape(n, -1)
+        if self.obs_mode == "state":
+            q = state.quad
+            p = 2.0 * (q.p - self.box_low) / (self.box_high - self.box_low) - 1.0
+            return torch.cat((p, q.R.reshape(n, 9), q.v / self.v_bound, actions), dim=-1)
+        return torch.cat((state.features.reshape(n, -1), actions), dim=-1)
+
+    def state_targets(self, state: TaskState | None = None) -> Tensor:
+        """The 15-value regression target of pretraining: ``[p scaled to the box, vec(R), v / v_bound]``."""
+        q = (self.state if state is None else state).quad
+        n = q.p.shape[0]
+        p = 2.0 * (q.p - self.box_low) / (self.box_high - self.box_low) - 1.0
+        return torch.cat((p, q.R.reshape(n, 9), q.v / self.v_bound), dim=-1)
+
+    # ------------------------------------------------------------------ step
+    def clip_action(self, action: Tensor) -> Tensor:
+        return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
+
+    def step_core(self, state: TaskState, action: Tensor, fresh: TaskState | None
+                  ) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
+        """Pure step: ``(state, action, reset states or None) -> (state', obs', reward, terminated, truncated, quad')``."""
+        u = self.clip_action(action)
+        u_prev = state.u_hist[:, 0]
+        hist = torch.cat((u.unsqueeze(1), state.u_hist[:, :-1]), dim=1)          # hist[:, j] = u_{t-j}
+        commands = torch.stack([hist[:, lag] for lag in self.schedule.lags], dim=1)
+        quad = self.dynamics.step(state.quad, commands, state.thrust_scale, state.drag_scale)
+
+        finite = torch.isfinite(quad.p).all(-1) & torch.isfinite(quad.v).all(-1) & \
+            torch.isfinite(quad.R).flatten(1).all(-1) & torch.isfinite(quad.omega).all(-1)
+        inside = ((quad.p >= self.box_low) & (quad.p <= self.box_high)).all(-1)
+        terminated = ~(inside & finite)
+        t_next = state.t + 1
+        truncated = (t_next >= self.episode_steps) & ~terminated
+
+        rate = self.reward_fn.rate(quad.p, quad.v, quad.omega, u, u_prev, self.goal, self.u_hover)
+        rate = torch.where(finite, rate, torch.zeros_like(rate))
+        reward = self.dt * rate
+        if self.reward_fn.crash_penalty:
+            time_left = (self.episode_steps - t_next).clamp(min=0).to(self.dtype) * self.dt
+            reward = reward + torch.where(terminated, rate.detach() * time_left, torch.zeros_like(rate))
+
+        if self.n_frames:
+            frame, _ = self.camera.observe(self.feature_points, quad.p, quad.R)
+            features = torch.cat((frame.unsqueeze(1), state.features[:, :-1]), dim=1)
+        else:
+            features = state.features
+        nxt = TaskState(quad, hist, features, t_next, state.thrust_scale, state.drag_scale)
+        if fresh is not None:
+            done = terminated | truncated
+            nxt = merge_states(done, fresh, nxt)
+        return nxt, self.observe(nxt), reward, terminated, truncated, quad
+
+    def step(self, action: Tensor, auto_reset: bool = True) -> StepOutput:
+        """Advance every environment by one policy step under ``action`` ``[N, 4]`` (physical units).
+
+        With ``auto_reset`` the environments that crashed or reached the episode length start a new
+        episode (fresh draws from the task's initial distribution) while the others keep their
+        autograd history; the returned observation is then that of the new episode.
+        """
+        if action.shape != (self.num_envs, 4):
+            raise ValueError(f"action: expected shape [{self.num_envs}, 4], got {list(action.shape)}")
+        if action.dtype != self.dtype or action.device != self.device:
+            raise ValueError(f"action: expected dtype {self.dtype} on {self.device}, got {action.dtype} on {action.device}")
+        if self.check_finite and not bool(torch.isfinite(action).all()):
+            bad = (~torch.isfinite(action)).any(-1).nonzero().flatten().tolist()
+            raise NonFiniteError(f"action: NaN or Inf in environments {bad[:10]}")
+        fresh = self.sample_initial() if auto_reset else None
+        nxt, obs, reward, terminated, truncated, quad = self._step_fn(self.state, action, fresh)
+        self.state = nxt
+        return StepOutput(obs, reward, terminated, truncated, quad)
+
+    def detach_(self) -> None:
+        """Cut the autograd history of the current state (start of a new training window)."""
+        s = self.state
+        self.state = TaskState(s.quad.detach(), s.u_hist.detach(), s.features.detach(), s.t, s.thrust_scale,
+                               s.drag_scale)
+
+
+def merge_states(mask: Tensor, new: TaskState, old: TaskState) -> TaskState:
+    """Row-wise ``where(mask, new, old)`` over every tensor of a :class:`TaskState`."""
+    def pick(a: Tensor, b: Tensor) -> Tensor:
+        m = mask.reshape(mask.shape[0], *([1] * (a.dim() - 1)))
+        return torch.where(m, a, b)
+
+    quad = QuadState(*(pick(a, b) for a, b in zip(new.quad, old.quad)))
+    return TaskState(quad, pick(new.u_hist, old.u_hist), pick(new.features, old.features), pick(new.t, old.t),
+                     pick(new.thrust_scale, old.thrust_scale), pick(new.drag_scale, old.drag_scale))
