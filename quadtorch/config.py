@@ -78,6 +78,9 @@ def make_task(cfg: DictConfig, num_envs: int | None = None, grad: str | None = N
     from quadtorch.tasks import HoverTask
 
     task_cfg = as_container(cfg.task)
+    for key in ("episode_steps", "init", "randomize"):   # task-config entries that callers may override
+        if key in kwargs:
+            task_cfg[key] = kwargs.pop(key)
     options = dict(
         num_envs=int(cfg.num_envs if num_envs is None else num_envs),
         obs=cfg.obs.type,

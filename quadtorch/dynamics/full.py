@@ -79,9 +79,19 @@ def full_substep(state: QuadState, command: Tensor, thrust_scale: Tensor, drag_s
     return QuadState(p_next, R_next, v_next, omega_next, w_next, acc)
 
 
+def reorthonormalize(R: Tensor) -> Tensor:
+    """One Newton step of the polar decomposition, ``R (3 I - R^T R) / 2``.
+
+    The exponential map keeps ``R`` on SO(3) only up to rounding: in float32 the error of
+    ``R R^T - I`` grows systematically (about 4e-4 after 10 s at 1 kHz). This step removes the
+    drift quadratically and is the identity (value and tangent-space derivative) on SO(3).
+    """
+    return 1.5 * R - 0.5 * matmul3(R, matmul3(R.transpose(-1, -2), R))
+
+
 def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_scale: Tensor,
                   drag_scale: Tensor, P: QuadrotorParams, dt: float) -> QuadState:
-    """``n_substeps`` full-model steps under one constant command."""
+    """``n_substeps`` full-model steps under one constant command (attitude re-orthonormalised at the end)."""
     for _ in range(n_substeps):
         state = full_substep(state, command, thrust_scale, drag_scale, P, dt)
-    return state
+    return state._replace(R=reorthonormalize(state.R))

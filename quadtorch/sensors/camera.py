@@ -17,6 +17,7 @@ from torch import Tensor
 from quadtorch.errors import ConfigError
 
 _EPS = 1e-9
+_TINY = 1e-30
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,11 @@ class DoubleSphereCamera:
 
     def project_camera(self, X: Tensor) -> tuple[Tensor, Tensor]:
         """Pixel coordinates ``[..., 2]`` and validity ``[...]`` of camera-frame points ``[..., 3]``."""
-        x, y, z = X.unbind(-1)
+        # The projection and its validity are invariant to the scale of X: normalise by the largest
+        # component (held constant, which leaves the gradient exact) so that squares cannot overflow
+        # (float32 at ~1e19 m) or underflow.
+        scale = torch.clamp(X.detach().abs().amax(-1, keepdim=True), min=_TINY)
+        x, y, z = (X / scale).unbind(-1)
         d1 = torch.sqrt(torch.clamp(x * x + y * y + z * z, min=_EPS))
         zs = self.xi * d1 + z
         d2 = torch.sqrt(torch.clamp(x * x + y * y + zs * zs, min=_EPS))

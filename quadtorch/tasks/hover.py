@@ -121,9 +121,9 @@ class HoverTask:
         self.delay = float(delay)
         self.schedule = delay_schedule(self.delay, self.dt, self.sim_dt)
         self.dynamics = QuadrotorDynamics(self.params, self.schedule, grad)
+        # a tensor, so that changing the episode length does not recompile the step
+        self._episode_len = torch.zeros((), dtype=torch.long, device=self.device)
         self.episode_steps = int(task_cfg["episode_steps"])
-        if self.episode_steps < 1:
-            raise ConfigError("task.episode_steps", f"must be positive, got {self.episode_steps}")
         self.randomize = bool(task_cfg["randomize"] if randomize is None else randomize)
         rnd = task_cfg["randomization"]
         self.thrust_range = _floats(rnd, "thrust_scale", 2, "task.randomization")
@@ -181,6 +181,7 @@ class HoverTask:
         else:
             self.obs_dim = self.n_frames * self.feature_points.shape[0] * 2 + 4 * self.n_actions_obs
 
+        self._obs_affine = self.observation_affine()
         self.generator = torch.Generator(device=self.device)
         self.seed(seed)
         self._compiled = bool(compile)
@@ -199,6 +200,16 @@ class HoverTask:
 
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
+
+    @property
+    def episode_steps(self) -> int:
+        return int(self._episode_len)
+
+    @episode_steps.setter
+    def episode_steps(self, steps: int) -> None:
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+            raise ConfigError("task.episode_steps", f"must be a positive integer, got {steps!r}")
+        self._episode_len.fill_(steps)
 
     @property
     def hover_motor_speed(self) -> float:
@@ -291,15 +302,42 @@ class HoverTask:
     def scale_actions(self, u: Tensor) -> Tensor:
         return 2.0 * (u - self.action_low) / (self.action_high - self.action_low) - 1.0
 
-    def observe(self, state: TaskState) -> Tensor:
-        """Observation ``[N, obs_dim]`` of a task state (differentiable)."""
+    def raw_observation(self, state: TaskState) -> Tensor:
+        """Unscaled observation ``[N, obs_dim]``: physical units (state) or normalised pixels (features)."""
         n = state.t.shape[0]
-        actions = self.scale_actions(state.u_hist[:, : self.n_actions_obs]).reshape(n, -1)
+        actions = state.u_hist[:, : self.n_actions_obs].reshape(n, -1)
         if self.obs_mode == "state":
             q = state.quad
-            p = 2.0 * (q.p - self.box_low) / (self.box_high - self.box_low) - 1.0
-            return torch.cat((p, q.R.reshape(n, 9), q.v / self.v_bound, actions), dim=-1)
+            return torch.cat((q.p, q.R.reshape(n, 9), q.v, actions), dim=-1)
         return torch.cat((state.features.reshape(n, -1), actions), dim=-1)
+
+    def observation_affine(self) -> tuple[Tensor, Tensor]:
+        """``(scale, offset)`` with ``observation = raw * scale + offset``, each ``[obs_dim]``.
+
+        State: p scaled to the box, vec(R) (row-major) as is, v / ``obs_velocity_bound``;
+        features: as produced by the camera; actions: scaled by the action bounds. Everything
+        nominal lies in ``[-1, 1]``.
+        """
+        t = dict(device=self.device, dtype=self.dtype)
+        a_scale = 2.0 / (self.action_high - self.action_low)
+        a_offset = -1.0 - self.action_low * a_scale
+        parts_s, parts_o = [], []
+        if self.obs_mode == "state":
+            p_scale = 2.0 / (self.box_high - self.box_low)
+            parts_s += [p_scale, torch.ones(9, **t), torch.full((3,), 1.0 / self.v_bound, **t)]
+            parts_o += [-1.0 - self.box_low * p_scale, torch.zeros(9, **t), torch.zeros(3, **t)]
+        else:
+            n_feat = self.n_frames * self.feature_points.shape[0] * 2
+            parts_s.append(torch.ones(n_feat, **t))
+            parts_o.append(torch.zeros(n_feat, **t))
+        parts_s += [a_scale] * self.n_actions_obs
+        parts_o += [a_offset] * self.n_actions_obs
+        return torch.cat(parts_s), torch.cat(parts_o)
+
+    def observe(self, state: TaskState) -> Tensor:
+        """Observation ``[N, obs_dim]`` of a task state (differentiable), see :meth:`observation_affine`."""
+        scale, offset = self._obs_affine
+        return self.raw_observation(state) * scale + offset
 
     def state_targets(self, state: TaskState | None = None) -> Tensor:
         """The 15-value regression target of pretraining: ``[p scaled to the box, vec(R), v / v_bound]``."""
@@ -326,13 +364,13 @@ class HoverTask:
         inside = ((quad.p >= self.box_low) & (quad.p <= self.box_high)).all(-1)
         terminated = ~(inside & finite)
         t_next = state.t + 1
-        truncated = (t_next >= self.episode_steps) & ~terminated
+        truncated = (t_next >= self._episode_len) & ~terminated
 
         rate = self.reward_fn.rate(quad.p, quad.v, quad.omega, u, u_prev, self.goal, self.u_hover)
         rate = torch.where(finite, rate, torch.zeros_like(rate))
         reward = self.dt * rate
         if self.reward_fn.crash_penalty:
-            time_left = (self.episode_steps - t_next).clamp(min=0).to(self.dtype) * self.dt
+            time_left = (self._episode_len - t_next).clamp(min=0).to(self.dtype) * self.dt
             reward = reward + torch.where(terminated, rate.detach() * time_left, torch.zeros_like(rate))
 
         if self.n_frames:
@@ -360,6 +398,8 @@ class HoverTask:
         if self.check_finite and not bool(torch.isfinite(action).all()):
             bad = (~torch.isfinite(action)).any(-1).nonzero().flatten().tolist()
             raise NonFiniteError(f"action: NaN or Inf in environments {bad[:10]}")
+        if self.grad == "none":
+            action = action.detach()          # grad="none": no graph at all, not even through the action terms
         fresh = self.sample_initial() if auto_reset else None
         nxt, obs, reward, terminated, truncated, quad = self._step_fn(self.state, action, fresh)
         self.state = nxt

@@ -1,0 +1,11 @@
+# Back-propagation through time in the differentiable simulator (paper, "Policy Optimization").
+name: bptt
+grad: simple            # simple: surrogate gradients | full: autodiff through the 1 kHz model
+lr: 1.0e-2              # Adam learning rate (obs-specific value in algo_obs/)
+lr_schedule: cosine     # cosine | constant
+lr_decay_iterations: ${iterations}   # cosine decay length
+lr_final: 0.0           # learning rate at the end of the cosine
+betas: [0.9, 0.999]
+weight_decay: 0.0
+grad_clip: null         # max global gradient norm; null disables clipping
+window: null            # BPTT window in policy steps; null = the training episode (task.episode_steps)

@@ -1,0 +1,13 @@
+# Evaluation shared by every algorithm: a fixed, seeded set of initial states, deterministic actions.
+num_envs: 256          # initial states of the evaluation set
+seed: 12345            # seed of the evaluation set (independent of the training seed)
+init: default          # initial distribution of the evaluation set
+seconds: 3.0           # main evaluation episode (the paper's reward targets refer to it)
+long_seconds: 10.0     # long evaluation episode (success rate reported as success_rate_10s)
+every: 10              # evaluate every N training iterations (and at the end)
+long_every_eval: false # also run the long evaluation at every evaluation (else only at the end)
+plot_envs: 16          # trajectories drawn in the plots
+success:               # success: no crash and, at the end of the episode, all of
+  position_tol: 0.2    #   |p - goal| below this (m)
+  velocity_tol: 0.2    #   |v| below this (m/s)
+  tilt_tol_deg: 15.0   #   angle between body z and world z below this (degrees)

@@ -1,0 +1,1 @@
+"""Training algorithms: BPTT (differentiable simulation), PPO (torchrl), state-representation pretraining."""

@@ -1,0 +1,134 @@
+"""Back-propagation through time in the differentiable simulator."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from torch import Tensor
+
+from quadtorch.errors import ConfigError
+from quadtorch.policies import MLPPolicy
+from quadtorch.tasks import HoverTask
+
+
+def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key: str = "algo.lr_schedule"):
+    """Multiplier of the base learning rate at iteration ``i`` (cosine or constant)."""
+    if schedule == "constant":
+        return lambda i: 1.0
+    if schedule != "cosine":
+        raise ConfigError(key, f"must be 'cosine' or 'constant', got {schedule!r}")
+    if decay_iterations < 1:
+        raise ConfigError("algo.lr_decay_iterations", f"must be positive, got {decay_iterations}")
+
+    def cosine(i: int) -> float:
+        x = min(i, decay_iterations) / decay_iterations
+        return final_ratio + (1.0 - final_ratio) * 0.5 * (1.0 + math.cos(math.pi * x))
+    return cosine
+
+
+def make_optimizer(params, algo_cfg: DictConfig) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+    lr = float(algo_cfg.lr)
+    if not lr > 0:
+        raise ConfigError("algo.lr", f"must be positive, got {lr}")
+    opt = torch.optim.Adam(params, lr=lr, betas=tuple(algo_cfg.betas) if "betas" in algo_cfg else (0.9, 0.999),
+                           weight_decay=float(algo_cfg.get("weight_decay", 0.0)))
+    final_ratio = float(algo_cfg.get("lr_final", 0.0)) / lr
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, make_lr_lambda(algo_cfg.lr_schedule, int(algo_cfg.lr_decay_iterations), final_ratio))
+    return opt, sched
+
+
+class BPTT:
+    """One iteration: roll out every environment over the training window with the chosen gradient
+    mode, take ``loss = -mean return`` and one Adam step (cosine-decayed learning rate, optional
+    gradient-norm clipping).
+
+    Each environment's return counts its rewards until its episode ends inside the window (the
+    crash cost covers the rest of a crashed episode); when the window is the whole training
+    episode every iteration starts from fresh initial states.
+    """
+
+    name = "bptt"
+
+    def __init__(self, cfg: DictConfig, task: HoverTask, policy: MLPPolicy):
+        self.cfg = cfg
+        self.task = task
+        self.policy = policy
+        a = cfg.algo
+        if a.grad not in ("simple", "full"):
+            raise ConfigError("algo.grad", f"BPTT needs simulator gradients: 'simple' or 'full', got {a.grad!r}")
+        task.grad = a.grad
+        self.window = int(a.window) if a.get("window") is not None else task.episode_steps
+        if not 1 <= self.window:
+            raise ConfigError("algo.window", f"must be a positive number of steps, got {self.window}")
+        self.grad_clip = None if a.get("grad_clip") is None else float(a.grad_clip)
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ConfigError("algo.grad_clip", f"must be positive or null, got {self.grad_clip}")
+        self.optimizer, self.scheduler = make_optimizer(policy.parameters(), a)
+        self._started = False
+
+    # ------------------------------------------------------------------
+    def act(self, obs: Tensor) -> Tensor:
+        return self.policy(obs)
+
+    def rollout(self, steps: int | None = None) -> Tensor:
+        """Differentiable returns ``[N]`` of one window."""
+        task = self.task
+        steps = self.window if steps is None else steps
+        if self.window >= task.episode_steps or not self._started:
+            task.reset()
+        else:
+            task.detach_()
+        self._started = True
+        obs = task.observe(task.state)
+        ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
+        alive = torch.ones(task.num_envs, dtype=torch.bool, device=task.device)
+        for _ in range(steps):
+            out = task.step(self.policy(obs), auto_reset=True)
+            ret = ret + torch.where(alive, out.reward, torch.zeros_like(out.reward))
+            alive = alive & ~(out.terminated | out.truncated)
+            obs = out.obs
+        return ret
+
+    def warmup(self) -> None:
+        """Run the compiled step forward and backward once (no parameter update)."""
+        ret = self.rollout(steps=2)
+        (-ret.mean()).backward()
+        self.optimizer.zero_grad(set_to_none=True)
+        self._started = False
+
+    def train_iteration(self, iteration: int) -> dict[str, float]:
+        ret = self.rollout()
+        loss = -ret.mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        params = [p for p in self.policy.parameters() if p.grad is not None]
+        max_norm = self.grad_clip if self.grad_clip is not None else float("inf")
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+        if not torch.isfinite(grad_norm):
+            raise FloatingPointError(f"BPTT iteration {iteration}: non-finite gradient norm {float(grad_norm)}")
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.optimizer.step()
+        self.scheduler.step()
+        return {
+            "train_return": float(ret.detach().mean()),
+            "loss": float(loss.detach()),
+            "grad_norm": float(grad_norm),
+            "lr": lr,
+            "env_steps": self.task.num_envs * self.window,
+        }
+
+    # ------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "task_rng": self.task.generator.get_state(),
+                "started": self._started}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.task.generator.set_state(state["task_rng"])
+        self._started = bool(state.get("started", False))

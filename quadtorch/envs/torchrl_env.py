@@ -1,0 +1,122 @@
+"""torchrl adapter: the hover task as a batched, differentiable ``EnvBase``."""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from quadtorch.config import as_container, group_config, load_config, make_task, resolve_device, resolve_dtype
+from quadtorch.errors import ConfigError
+from quadtorch.tasks import HoverTask, TaskState
+
+
+class QuadrotorHoverEnv(EnvBase):
+    """The hover task of quadtorch as a torchrl environment with batch size ``[num_envs]``.
+
+    Keys: ``"observation"`` (``[N, 27]`` state or ``[N, 82]`` features), ``"action"``
+    (``[c, wx, wy, wz]`` in physical units, bounded at the task limits), ``"reward"`` (``[N, 1]``,
+    ``dt r_t``, its sum over an episode is the return), ``"terminated"`` (crash), ``"truncated"``
+    (episode length), ``"done"`` and the physical state ``"p"``, ``"R"``, ``"v"``, ``"omega"``.
+
+    With ``grad="simple"`` or ``"full"`` the reward and the next observation keep their autograd
+    history: gradients flow from rewards through :meth:`step` back to the actions, so a BPTT loop
+    can be written against this env. ``env.reset(td)`` with ``"p"``/``"R"`` (and optionally
+    ``"v"``/``"omega"``) starts the environments from those states; a ``"_reset"`` mask resets only
+    part of the batch.
+    """
+
+    batch_locked = True
+
+    def __init__(self, num_envs: int = 1, obs: str = "state", grad: str = "simple", device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32, seed: int = 0, randomize: bool = True,
+                 task: HoverTask | None = None, quadrotor: str = "example", camera: str = "example",
+                 task_overrides: dict[str, Any] | None = None, compile: bool = False):
+        if task is None:
+            if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
+                raise ConfigError("num_envs", f"must be a positive integer, got {num_envs!r}")
+            if obs not in ("state", "features"):
+                raise ConfigError("obs", f"must be 'state' or 'features', got {obs!r}")
+            task_cfg = as_container(group_config("task", "hover"))
+            task_cfg.update(task_overrides or {})
+            obs_cfg = group_config("obs", obs)
+            delay = task_cfg.get("delay")
+            task = HoverTask(task_cfg, as_container(group_config("quadrotor", quadrotor)),
+                             as_container(group_config("camera", camera)), num_envs=num_envs, obs=obs, grad=grad,
+                             device=resolve_device(device), dtype=resolve_dtype(dtype), seed=seed,
+                             delay=obs_cfg.delay if delay is None else delay, randomize=randomize, compile=compile)
+        self.task = task
+        super().__init__(device=task.device, batch_size=torch.Size([task.num_envs]))
+        self._make_specs()
+
+    @classmethod
+    def from_config(cls, cfg: DictConfig | None = None, overrides: list[str] | None = None, num_envs: int | None = None,
+                    grad: str | None = None, **kwargs) -> "QuadrotorHoverEnv":
+        """Build from a composed Hydra config (``conf/config.yaml``) or from overrides of it."""
+        if cfg is None:
+            cfg = load_config(overrides or [])
+        return cls(task=make_task(cfg, num_envs=num_envs, grad=grad, **kwargs))
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        t = self.task
+        N = t.num_envs
+        dt = dict(dtype=t.dtype, device=t.device)
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(N, t.obs_dim), **dt),
+            p=Unbounded(shape=(N, 3), **dt),
+            R=Unbounded(shape=(N, 3, 3), **dt),
+            v=Unbounded(shape=(N, 3), **dt),
+            omega=Unbounded(shape=(N, 3), **dt),
+            shape=(N,),
+            device=t.device,
+        )
+        self.action_spec = Bounded(low=t.action_low.expand(N, 4), high=t.action_high.expand(N, 4), shape=(N, 4), **dt)
+        self.reward_spec = Unbounded(shape=(N, 1), **dt)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(N, 1), dtype=torch.bool, device=t.device),
+            terminated=Categorical(2, shape=(N, 1), dtype=torch.bool, device=t.device),
+            truncated=Categorical(2, shape=(N, 1), dtype=torch.bool, device=t.device),
+            shape=(N,),
+            device=t.device,
+        )
+
+    # ------------------------------------------------------------------ torchrl API
+    def _observation_td(self, obs: torch.Tensor, state: TaskState) -> dict[str, torch.Tensor]:
+        q = state.quad
+        return {"observation": obs, "p": q.p, "R": q.R, "v": q.v, "omega": q.omega}
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        t = self.task
+        mask = None
+        given = None
+        if tensordict is not None:
+            if "_reset" in tensordict.keys():
+                mask = tensordict.get("_reset").reshape(t.num_envs)
+            if "p" in tensordict.keys() or "R" in tensordict.keys():
+                if "p" not in tensordict.keys() or "R" not in tensordict.keys():
+                    raise ValueError("reset: a given state needs both 'p' and 'R'")
+                given = t.state_from(tensordict.get("p"), tensordict.get("R"),
+                                     tensordict.get("v", None), tensordict.get("omega", None))
+        state = t.reset(mask=mask, state=given)
+        zeros = torch.zeros(t.num_envs, 1, dtype=torch.bool, device=t.device)
+        out = self._observation_td(t.observe(state), state)
+        out.update(done=zeros, terminated=zeros.clone(), truncated=zeros.clone())
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        t = self.task
+        out = t.step(tensordict.get("action"), auto_reset=False)
+        terminated = out.terminated.unsqueeze(-1)
+        truncated = out.truncated.unsqueeze(-1)
+        td = self._observation_td(out.obs, t.state)
+        td.update(reward=out.reward.unsqueeze(-1), terminated=terminated, truncated=truncated,
+                  done=terminated | truncated)
+        return TensorDict(td, batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self.task.seed(seed)

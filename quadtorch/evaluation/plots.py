@@ -1,0 +1,77 @@
+"""Figures: evaluation trajectories and learning curves (matplotlib, Agg backend)."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from quadtorch.evaluation.evaluate import EvalResult  # noqa: E402
+
+
+def trajectory_figure(result: EvalResult, goal: Sequence[float], dt: float, title: str = ""):
+    """3D and top-down trajectories of the plotted environments and the position error over time."""
+    pos = result.positions.numpy()                     # [T+1, k, 3]
+    err = result.position_error.numpy()                # [T+1, N]
+    crashed = result.crashed.numpy()
+    k = pos.shape[1]
+    t = np.arange(err.shape[0]) * dt
+    fig = plt.figure(figsize=(15, 4.6))
+    ax3 = fig.add_subplot(1, 3, 1, projection="3d")
+    ax2 = fig.add_subplot(1, 3, 2)
+    ax1 = fig.add_subplot(1, 3, 3)
+    for i in range(k):
+        color = "tab:red" if crashed[i] else "tab:blue"
+        ax3.plot(pos[:, i, 0], pos[:, i, 1], pos[:, i, 2], color=color, lw=0.8, alpha=0.8)
+        ax3.scatter(pos[0, i, 0], pos[0, i, 1], pos[0, i, 2], color="k", s=6)
+        ax2.plot(pos[:, i, 0], pos[:, i, 1], color=color, lw=0.8, alpha=0.8)
+        ax2.scatter(pos[0, i, 0], pos[0, i, 1], color="k", s=6)
+    ax3.scatter(*goal, color="tab:green", marker="*", s=120)
+    ax3.set_xlabel("x [m]"); ax3.set_ylabel("y [m]"); ax3.set_zlabel("z [m]")
+    ax3.set_title("trajectories (red: crashed)")
+    ax2.scatter(goal[0], goal[1], color="tab:green", marker="*", s=120, zorder=5)
+    ax2.set_xlabel("x [m]"); ax2.set_ylabel("y [m]"); ax2.set_aspect("equal", adjustable="datalim")
+    ax2.set_title("top-down")
+    ax1.plot(t, err, color="tab:blue", lw=0.3, alpha=0.15)
+    ax1.plot(t, np.median(err, axis=1), color="k", lw=2, label="median")
+    ax1.plot(t, np.percentile(err, 90, axis=1), color="k", lw=1, ls="--", label="90th percentile")
+    ax1.set_yscale("log"); ax1.set_xlabel("time [s]"); ax1.set_ylabel("|p - p_des| [m]")
+    ax1.set_title(f"position error, {err.shape[1]} episodes")
+    ax1.legend(loc="upper right")
+    fig.suptitle(title or f"evaluation: return {result.mean_return:.2f}, success {100 * result.success_rate:.0f}%, "
+                          f"crashes {100 * result.crash_rate:.0f}%")
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig, path: str) -> None:
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def learning_curve_figure(curves: dict[str, list[tuple[np.ndarray, np.ndarray]]], x_label: str,
+                          targets: Sequence[float] = (-15.0, -11.0, -7.0, -5.3), title: str = "", ax=None):
+    """Mean and min-max spread of evaluation-return curves per method; ``curves[name] = [(x, y), ...]``."""
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name, runs in curves.items():
+        if not runs:
+            continue
+        grid = np.unique(np.concatenate([x for x, _ in runs]))
+        ys = np.stack([np.interp(grid, x, y, left=np.nan, right=np.nan) for x, y in runs])
+        mean = np.nanmean(ys, axis=0)
+        line, = ax.plot(grid, mean, label=f"{name} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+        if len(runs) > 1:
+            ax.fill_between(grid, np.nanmin(ys, axis=0), np.nanmax(ys, axis=0), color=line.get_color(), alpha=0.2)
+    for t in targets:
+        ax.axhline(t, color="gray", lw=0.6, ls=":")
+    ax.set_xlabel(x_label); ax.set_ylabel("evaluation return")
+    ax.set_ylim(bottom=max(ax.get_ylim()[0], -40))
+    ax.grid(alpha=0.3); ax.legend()
+    if title:
+        ax.set_title(title)
+    return ax.figure if own else ax

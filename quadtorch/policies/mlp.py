@@ -1,0 +1,99 @@
+"""Policies: the paper's MLP and the exported, self-contained controller."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str = "relu") -> nn.Sequential:
+    if activation not in _ACTIVATIONS:
+        from quadtorch.errors import ConfigError
+        raise ConfigError("policy.activation", f"must be one of {sorted(_ACTIVATIONS)}, got {activation!r}")
+    layers: list[nn.Module] = []
+    d = in_dim
+    for h in hidden:
+        layers += [nn.Linear(d, int(h)), _ACTIVATIONS[activation]()]
+        d = int(h)
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+class MLPPolicy(nn.Module):
+    """Deterministic policy ``u = W_L relu(... relu(W_1 o)) + b_L`` in physical action units.
+
+    The output layer starts small (weights scaled by ``out_init_scale``) with its bias at
+    ``u_hover`` so that the untrained policy hovers open loop.
+    """
+
+    def __init__(self, obs_dim: int, hidden: Sequence[int], u_hover: Tensor, activation: str = "relu",
+                 out_init_scale: float = 0.01):
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.hidden = tuple(int(h) for h in hidden)
+        self.activation = activation
+        self.out_init_scale = float(out_init_scale)
+        self.net = mlp(obs_dim, self.hidden, 4, activation)
+        self.register_buffer("u_hover", u_hover.detach().clone())
+        self.reset_output_layer()
+
+    @property
+    def trunk(self) -> nn.Sequential:
+        """The hidden layers (what pretraining transfers)."""
+        return self.net[:-1]
+
+    @property
+    def head(self) -> nn.Linear:
+        return self.net[-1]
+
+    def reset_output_layer(self) -> None:
+        head = self.head
+        head.reset_parameters()
+        with torch.no_grad():
+            head.weight.mul_(self.out_init_scale)
+            head.bias.copy_(self.u_hover.to(head.bias.dtype))
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return self.net(obs)
+
+
+class ExportedPolicy(nn.Module):
+    """A flyable controller: raw observation in, clipped physical action out.
+
+    ``raw`` is, for the state task, ``[p (m), vec(R) row-major, v (m/s), last 3 actions]`` and, for
+    the feature task, ``[5 x 7 normalised feature coordinates (newest frame first), last 3
+    actions]``; actions are ``[c (m/s^2), wx, wy, wz (rad/s)]``, newest first. The observation
+    scaling of training and the action limits are stored inside.
+    """
+
+    def __init__(self, net: nn.Module, obs_scale: Tensor, obs_offset: Tensor, action_low: Tensor, action_high: Tensor):
+        super().__init__()
+        self.net = net
+        self.register_buffer("obs_scale", obs_scale.detach().clone())
+        self.register_buffer("obs_offset", obs_offset.detach().clone())
+        self.register_buffer("action_low", action_low.detach().clone())
+        self.register_buffer("action_high", action_high.detach().clone())
+
+    def forward(self, raw: Tensor) -> Tensor:
+        u = self.net(raw * self.obs_scale + self.obs_offset)
+        return torch.maximum(torch.minimum(u, self.action_high), self.action_low)
+
+
+def export_policy(policy: nn.Module, task, path: str) -> str:
+    """Save ``policy`` as a TorchScript :class:`ExportedPolicy` (CPU, float32) at ``path``."""
+    import copy
+
+    scale, offset = task.observation_affine()
+    inner = policy.net if isinstance(policy, MLPPolicy) else policy   # plain modules script cleanly
+    net = copy.deepcopy(inner).to("cpu", torch.float32).eval()
+    module = ExportedPolicy(net, scale.cpu().float(), offset.cpu().float(), task.action_low.cpu().float(),
+                            task.action_high.cpu().float())
+    scripted = torch.jit.script(module)
+    tmp = f"{path}.tmp"
+    scripted.save(tmp)
+    import os
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,244 @@
+"""The training job behind ``train.py``: any algorithm, shared evaluation, logs, checkpoints.
+
+A run directory holds TensorBoard events (``tb/``), ``curve.csv``, ``summary.json``,
+``trajectories.png`` (the final 3 s evaluation), ``trajectories_10s.png``, ``checkpoint.pt``
+(written atomically; ``resume=PATH`` continues from it) and ``policy.pt`` (the exported
+TorchScript controller, see :class:`quadtorch.policies.ExportedPolicy`).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from quadtorch.config import make_task, resolve_device, resolve_dtype
+from quadtorch.errors import ConfigError
+from quadtorch.evaluation import EvalResult, Evaluator
+from quadtorch.evaluation.plots import save_figure, trajectory_figure
+from quadtorch.policies import MLPPolicy, export_policy
+
+CURVE_COLUMNS = ("iteration", "env_steps", "wall_time_s", "eval_return", "success_rate")
+ALGORITHMS = ("bptt", "ppo")
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Fail at start, naming the key, on values that cannot work."""
+    resolve_device(cfg.device)
+    resolve_dtype(cfg.dtype)
+    if cfg.algo.name not in ALGORITHMS:
+        raise ConfigError("algo.name", f"must be one of {ALGORITHMS}, got {cfg.algo.name!r}")
+    for key in ("num_envs", "iterations"):
+        v = cfg[key]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(key, f"must be a positive integer, got {v!r}")
+    if not isinstance(cfg.seed, int):
+        raise ConfigError("seed", f"must be an integer, got {cfg.seed!r}")
+    if cfg.obs.type not in ("state", "features"):
+        raise ConfigError("obs.type", f"must be 'state' or 'features', got {cfg.obs.type!r}")
+    hidden = list(cfg.policy.hidden)
+    if not hidden or any(not isinstance(h, int) or h < 1 for h in hidden):
+        raise ConfigError("policy.hidden", f"must be a list of positive layer widths, got {hidden}")
+    if int(cfg.eval.every) < 1:
+        raise ConfigError("eval.every", f"must be a positive number of iterations, got {cfg.eval.every}")
+    if int(cfg.checkpoint_every) < 1:
+        raise ConfigError("checkpoint_every", f"must be positive, got {cfg.checkpoint_every}")
+    if cfg.get("threads") is not None and int(cfg.threads) < 1:
+        raise ConfigError("threads", f"must be a positive integer or null, got {cfg.threads}")
+    if cfg.resume is not None and not Path(str(cfg.resume)).is_file():
+        raise ConfigError("resume", f"no checkpoint at {cfg.resume!r}")
+
+
+def build_policy(cfg: DictConfig, task) -> MLPPolicy:
+    return MLPPolicy(task.obs_dim, list(cfg.policy.hidden), task.u_hover, cfg.policy.activation,
+                     float(cfg.policy.out_init_scale)).to(device=task.device, dtype=task.dtype)
+
+
+def build_algorithm(cfg: DictConfig, task, policy):
+    if cfg.algo.name == "bptt":
+        from quadtorch.algorithms.bptt import BPTT
+        return BPTT(cfg, task, policy)
+    from quadtorch.algorithms.ppo import PPO
+    return PPO(cfg, task, policy)
+
+
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` atomically (temporary file in the same folder, then rename)."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+class Run:
+    """One training run; :meth:`train` returns the summary that ends up in ``summary.json``."""
+
+    def __init__(self, cfg: DictConfig, out_dir: str | Path):
+        validate_config(cfg)
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        if cfg.get("threads") is not None:
+            torch.set_num_threads(int(cfg.threads))
+        torch.manual_seed(int(cfg.seed))
+        self.make_task = partial(make_task, cfg)
+        self.task = self.make_task(grad=cfg.algo.grad)
+        self.policy = build_policy(cfg, self.task)
+        self.evaluator = Evaluator(cfg.eval, self.make_task)
+        self.writer = None
+        self.curve: list[dict[str, float]] = []
+        self.iteration = 0
+        self.env_steps = 0
+        self.wall_time = 0.0
+        self.pretrain_info: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ helpers
+    def _tb(self):
+        if self.writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+            self.writer = SummaryWriter(str(self.out / "tb"))
+        return self.writer
+
+    def log(self, tag: str, value: float, step: int) -> None:
+        self._tb().add_scalar(tag, value, step)
+
+    def _evaluate(self, algo, final: bool = False) -> EvalResult:
+        res = self.evaluator.run(algo.act)
+        row = {"iteration": self.iteration, "env_steps": self.env_steps, "wall_time_s": round(self.wall_time, 4),
+               "eval_return": res.mean_return, "success_rate": res.success_rate}
+        self.curve.append(row)
+        for k, v in res.metrics().items():
+            self.log(f"eval/{k}", v, self.env_steps)
+        self.log("eval/return_vs_time_ms", res.mean_return, int(1000 * self.wall_time))
+        if final or self.cfg.eval.get("long_every_eval", False):
+            long = self.evaluator.run(algo.act, seconds=float(self.cfg.eval.long_seconds))
+            for k, v in long.metrics("_10s").items():
+                self.log(f"eval/{k}", v, self.env_steps)
+            res.long = long  # type: ignore[attr-defined]
+        if final or len(self.curve) % 5 == 1:
+            fig = trajectory_figure(res, self.task.goal.tolist(), self.task.dt,
+                                    f"iteration {self.iteration}: return {res.mean_return:.2f}")
+            self._tb().add_figure("eval/trajectories", fig, self.env_steps)
+        return res
+
+    def _write_curve(self) -> None:
+        path = self.out / "curve.csv"
+        tmp = path.with_name("curve.csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CURVE_COLUMNS)
+            w.writeheader()
+            for row in self.curve:
+                w.writerow({k: row[k] for k in CURVE_COLUMNS})
+        os.replace(tmp, path)
+
+    def _checkpoint(self, algo) -> None:
+        save_checkpoint(self.out / "checkpoint.pt", {
+            "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
+            "curve": self.curve, "algorithm": algo.state_dict(), "torch_rng": torch.get_rng_state(),
+            "pretrain": self.pretrain_info, "config": OmegaConf.to_container(self.cfg, resolve=True),
+        })
+
+    def _pretrain(self) -> None:
+        from quadtorch.algorithms.pretrain import pretrain_policy
+        pc = self.cfg.pretrain
+        data_task = self.make_task(num_envs=int(pc.envs), grad="none", seed=int(self.cfg.seed) + 1)
+        g = torch.Generator(device=self.task.device).manual_seed(int(self.cfg.seed) + 2)
+        res = pretrain_policy(self.policy, data_task, pc, generator=g, log=self.log,
+                              progress=bool(self.cfg.progress))
+        self.pretrain_info = {"pretrain_initial_loss": res.initial_loss, "pretrain_final_loss": res.final_loss,
+                              "pretrain_dataset": res.dataset_size, "pretrain_time_s": res.collect_time_s + res.train_time_s}
+
+    # ------------------------------------------------------------------ main loop
+    def train(self) -> dict[str, Any]:
+        cfg = self.cfg
+        resume = None
+        if cfg.resume is not None:
+            resume = torch.load(str(cfg.resume), map_location=self.task.device, weights_only=False)
+        elif cfg.get("pretrain", {}).get("enabled", False):
+            self._pretrain()
+        algo = build_algorithm(cfg, self.task, self.policy)
+        t0 = time.perf_counter()
+        algo.warmup()
+        compile_time = time.perf_counter() - t0
+        if resume is not None:
+            algo.load_state_dict(resume["algorithm"])
+            torch.set_rng_state(resume["torch_rng"])
+            self.iteration, self.env_steps, self.wall_time = resume["iteration"], resume["env_steps"], resume["wall_time"]
+            self.curve = list(resume["curve"])
+            self.pretrain_info = dict(resume.get("pretrain", {}))
+        else:
+            self._evaluate(algo)
+        n_iter = int(cfg.iterations)
+        bar = None
+        if cfg.progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=n_iter, initial=self.iteration, desc=f"{cfg.algo.name}/{cfg.obs.type}", dynamic_ncols=True)
+        last_eval = None
+        while self.iteration < n_iter:
+            start = time.perf_counter()
+            m = algo.train_iteration(self.iteration)
+            dt = time.perf_counter() - start
+            self.wall_time += dt
+            self.env_steps += int(m["env_steps"])
+            self.iteration += 1
+            sps = m["env_steps"] / dt
+            for k, v in m.items():
+                if k != "env_steps":
+                    self.log(f"train/{k}", v, self.env_steps)
+            self.log("train/steps_per_s", sps, self.env_steps)
+            self.log("train/env_steps", self.env_steps, self.iteration)
+            if self.iteration % int(cfg.eval.every) == 0 or self.iteration == n_iter:
+                last_eval = self._evaluate(algo, final=self.iteration == n_iter)
+                self._write_curve()
+            if self.iteration % int(cfg.checkpoint_every) == 0 or self.iteration == n_iter:
+                self._checkpoint(algo)
+            if bar is not None:
+                post = {"return": f"{m['train_return']:.2f}", "steps/s": f"{sps:,.0f}"}
+                if last_eval is not None:
+                    post["eval"] = f"{last_eval.mean_return:.2f}"
+                bar.set_postfix(post)
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        if last_eval is None:     # resumed a finished run
+            last_eval = self._evaluate(algo, final=True)
+            self._write_curve()
+        return self._finish(algo, last_eval, compile_time)
+
+    def _finish(self, algo, res: EvalResult, compile_time: float) -> dict[str, Any]:
+        cfg = self.cfg
+        long = getattr(res, "long", None) or self.evaluator.run(algo.act, seconds=float(cfg.eval.long_seconds))
+        save_figure(trajectory_figure(res, self.task.goal.tolist(), self.task.dt), str(self.out / "trajectories.png"))
+        save_figure(trajectory_figure(long, self.task.goal.tolist(), self.task.dt,
+                                      f"{long.seconds:.0f} s evaluation: return {long.mean_return:.2f}, "
+                                      f"success {100 * long.success_rate:.0f}%"),
+                    str(self.out / "trajectories_10s.png"))
+        summary = {
+            "algo": cfg.algo.name, "obs": cfg.obs.type, "seed": int(cfg.seed), "num_envs": int(cfg.num_envs),
+            "iterations": self.iteration, "env_steps": self.env_steps, "wall_time_s": round(self.wall_time, 3),
+            "compile_time_s": round(compile_time, 3),
+            "final_eval_return": res.mean_return, "success_rate": res.success_rate, "crash_rate": res.crash_rate,
+            "final_position_error": res.final_position_error,
+            "eval_return_10s": long.mean_return, "success_rate_10s": long.success_rate,
+            "crash_rate_10s": long.crash_rate, "final_position_error_10s": long.final_position_error,
+            "best_eval_return": max(r["eval_return"] for r in self.curve),
+            **self.pretrain_info,
+        }
+        if cfg.export:
+            summary["policy"] = export_policy(algo.policy, self.task, str(self.out / "policy.pt"))
+        tmp = self.out / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, self.out / "summary.json")
+        w = self._tb()
+        hparams = {"algo": cfg.algo.name, "obs": cfg.obs.type, "num_envs": int(cfg.num_envs),
+                   "lr": float(cfg.algo.lr), "seed": int(cfg.seed), "grad": str(cfg.algo.grad),
+                   "hidden": str(list(cfg.policy.hidden))}
+        w.add_hparams(hparams, {"hparam/final_eval_return": res.mean_return,
+                                "hparam/success_rate_10s": long.success_rate}, run_name="hparams")
+        w.close()
+        return summary

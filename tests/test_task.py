@@ -1,0 +1,424 @@
+"""Hover task: reward, termination, truncation, resets, seeding, observations, config errors."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from conftest import ds_project_ref, huber_ref, load_group, make_task, reward_rate_ref, rot_z, world_to_camera_ref
+from quadtorch.errors import ConfigError, NonFiniteError
+from quadtorch.tasks import HoverReward, HoverTask, huber_norm
+from quadtorch.utils.rotations import matrix_to_euler_zyx
+
+F64 = torch.float64
+DT = 0.02
+
+
+# ------------------------------------------------------------------------------- reward
+def test_huber_norm_values_and_gradients():
+    x = torch.tensor([[0.3, 0.4], [3.0, 4.0], [0.6, 0.8], [0.0, 0.0]], dtype=F64, requires_grad=True)
+    h = huber_norm(x)
+    assert torch.allclose(h, torch.tensor([0.125, 4.5, 0.5, 0.0], dtype=F64))
+    (g,) = torch.autograd.grad(h.sum(), x)
+    assert torch.isfinite(g).all()
+    assert torch.allclose(g[0], x[0].detach())                 # inside: d(0.5|x|^2) = x
+    assert torch.allclose(g[1], torch.tensor([0.6, 0.8], dtype=F64))   # outside: x / |x|
+    assert torch.equal(g[3], torch.zeros(2, dtype=F64))         # finite (zero) at the origin
+
+
+def test_huber_norm_second_order_finite_at_zero():
+    x = torch.zeros(1, 3, dtype=F64, requires_grad=True)
+    (g,) = torch.autograd.grad(huber_norm(x).sum(), x, create_graph=True)
+    (gg,) = torch.autograd.grad(g.sum(), x)
+    assert torch.isfinite(gg).all()
+
+
+def test_reward_rate_hand_computed():
+    rf = HoverReward.from_config(load_group("task", "hover")["reward"])
+    goal = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+    u_hover = torch.tensor([9.81, 0.0, 0.0, 0.0], dtype=F64)
+    p = torch.tensor([[0.1, 0.0, 1.0], [1.0, 1.0, 2.0]], dtype=F64)
+    v = torch.tensor([[3.0, 0.0, 4.0], [0.0, 0.0, 0.0]], dtype=F64)
+    w = torch.tensor([[0.0, 0.5, 0.0], [0.0, 0.0, 0.0]], dtype=F64)
+    u = torch.tensor([[10.81, 0.0, 0.0, 0.0], [9.81, 0.0, 0.0, 0.0]], dtype=F64)
+    u_prev = torch.tensor([[10.81, 2.0, 0.0, 0.0], [9.81, 0.0, 0.0, 0.0]], dtype=F64)
+    r = rf.rate(p, v, w, u, u_prev, goal, u_hover)
+    # row 0: |5 dp| = 0.5 -> 0.125; |v| = 5 -> 4.5; |w| = 0.5 -> 0.125; |du_h| = 1 -> 0.5; |du| = 2 -> 1.5
+    r0 = -(0.2 * 0.125 + 0.1 * 4.5 + 0.1 * 0.125 + 0.5 * 0.5 + 0.01 * 1.5)
+    # row 1: |5 dp| = 5 sqrt(3) -> 5 sqrt(3) - 0.5, the rest zero
+    r1 = -0.2 * (5.0 * math.sqrt(3.0) - 0.5)
+    assert r[0].item() == pytest.approx(r0, abs=1e-12)
+    assert r[1].item() == pytest.approx(r1, abs=1e-12)
+
+
+def test_reward_config_validation():
+    cfg = load_group("task", "hover")["reward"]
+    with pytest.raises(ConfigError) as e:
+        HoverReward.from_config(dict(cfg, velocity=-1.0))
+    assert e.value.key == "task.reward.velocity"
+
+
+def _set_state(task: HoverTask, p, R=None, v=None, omega=None):
+    p = torch.as_tensor(p, dtype=task.dtype)
+    n = p.shape[0]
+    R = torch.eye(3, dtype=task.dtype).expand(n, 3, 3).clone() if R is None else R
+    task.reset(state=task.state_from(p, R, v, omega))
+
+
+@pytest.mark.parametrize("grad", ["simple", "full"])
+def test_step_reward_is_dt_times_rate(grad):
+    task = make_task(3, grad=grad, delay=0.03, dtype=F64)
+    _set_state(task, [[0.2, -0.1, 1.1], [1.0, 1.0, 2.0], [-2.0, 0.5, 0.6]],
+               v=[[0.5, 0.0, -0.2], [0.0, 1.0, 0.0], [2.0, 2.0, 1.0]],
+               omega=[[0.1, 0.2, -0.3], [0.0, 0.0, 0.0], [1.0, -1.0, 0.5]])
+    u_hover = task.u_hover
+    actions = [u_hover + torch.tensor(d, dtype=F64) for d in
+               ([[0.3, 0.2, 0.0, -0.1], [2.4, 0.0, 0.0, 3.2], [0.0, 0.5, 0.5, 0.5]],
+                [[1.0, -0.2, 0.1, 0.0], [-2.0, 0.3, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])]
+    u_prev = u_hover.expand(3, 4)
+    for k, a in enumerate(actions):
+        a = a.clone().requires_grad_()
+        out = task.step(a, auto_reset=False)
+        q = out.next_quad
+        for i in range(3):
+            r = reward_rate_ref(q.p[i].tolist(), q.v[i].tolist(), q.omega[i].tolist(), a[i].tolist(), u_prev[i].tolist())
+            assert out.reward[i].item() == pytest.approx(DT * r, rel=1e-10, abs=1e-13)
+        if k == 0:
+            # with the 0.03 s delay the state of step 0 does not depend on this action: only the action
+            # terms do, d r / du = -(0.5 + 0.01) dH(u - u_hover) (u_prev = u_hover)
+            (g,) = torch.autograd.grad(out.reward.sum(), a)
+            x = (a - u_hover).detach()
+            dH = torch.where(x.norm(dim=-1, keepdim=True) <= 1.0, x, x / x.norm(dim=-1, keepdim=True))
+            assert torch.allclose(g, -DT * 0.51 * dH, rtol=1e-10, atol=1e-14)
+        u_prev = a.detach()
+        assert not out.terminated.any() and not out.truncated.any()
+    assert torch.equal(task.state.t, torch.full((3,), 2))
+
+
+def test_actions_are_clipped():
+    task = make_task(1, grad="none", delay=0.0, dtype=F64)
+    _set_state(task, [[0.0, 0.0, 1.0]])
+    big = torch.tensor([[1000.0, 100.0, -100.0, 50.0]], dtype=F64)
+    out = task.step(big, auto_reset=False)
+    u = task.state.u_hist[0, 0]
+    assert torch.allclose(u, torch.tensor([70.0, 6.0, -6.0, 4.0], dtype=F64))
+    r = reward_rate_ref(out.next_quad.p[0].tolist(), out.next_quad.v[0].tolist(), out.next_quad.omega[0].tolist(),
+                        u.tolist(), task.u_hover.tolist())
+    assert out.reward.item() == pytest.approx(DT * r, rel=1e-10)
+
+
+def test_crash_terminates_and_adds_detached_cost_once():
+    task = make_task(3, grad="simple", delay=0.03, dtype=F64, randomize=True)
+    _set_state(task, [[0.0, 0.0, 0.002], [4.999, 0.0, 1.0], [0.0, 0.0, 1.0]],
+               v=[[0.0, 0.0, -1.0], [5.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    a = (task.u_hover + torch.tensor([0.5, 0.2, 0.0, 0.0], dtype=F64)).expand(3, 4).clone().requires_grad_()
+    out = task.step(a, auto_reset=True)
+    assert out.terminated.tolist() == [True, True, False]
+    assert not out.truncated.any()
+    q = out.next_quad.detach()
+    assert float(q.p[0, 2]) < 0.0 and float(q.p[1, 0]) > 5.0
+    q = out.next_quad
+    for i in range(3):
+        r = reward_rate_ref(q.p[i].tolist(), q.v[i].tolist(), q.omega[i].tolist(), a[i].tolist(), task.u_hover.tolist())
+        time_left = (150 - 1) * DT if i < 2 else 0.0
+        assert out.reward[i].item() == pytest.approx(DT * r + r * time_left, rel=1e-10)
+    # the crash cost carries no gradient: all three rows have the same d reward / d action
+    (g,) = torch.autograd.grad(out.reward.sum(), a)
+    assert torch.allclose(g[0], g[2]) and torch.allclose(g[1], g[2]) and g.abs().sum() > 0
+    # the crashed rows started a new episode (t = 0, inside the box), the other kept going
+    assert task.state.t.tolist() == [0, 0, 1]
+    p = task.state.quad.p
+    assert ((p[:2] >= task.box_low + 0.5) & (p[:2] <= task.box_high - 0.5)).all()
+    # ... so the next step carries no crash cost any more
+    out2 = task.step(task.u_hover.expand(3, 4).clone(), auto_reset=True)
+    assert not out2.terminated[:2].any()
+    assert (out2.reward[:2].abs() < 2 * DT * 10).all()
+
+
+def test_crash_on_leaving_box_top():
+    task = make_task(1, grad="none", delay=0.0, dtype=F64)
+    _set_state(task, [[0.0, 0.0, 2.999]], v=[[0.0, 0.0, 3.0]])
+    out = task.step(task.u_hover.expand(1, 4).clone(), auto_reset=False)
+    assert out.terminated.tolist() == [True]
+
+
+def test_truncation_at_episode_steps_and_auto_reset():
+    task = make_task(2, grad="none", delay=0.03)
+    assert task.episode_steps == 150
+    _set_state(task, [[0.0, 0.0, 1.0], [1.0, 1.0, 1.5]])
+    hover = task.u_hover.expand(2, 4).clone()
+    for k in range(149):
+        out = task.step(hover, auto_reset=True)
+        assert not out.truncated.any() and not out.terminated.any()
+    assert task.state.t.tolist() == [149, 149]
+    out = task.step(hover, auto_reset=True)
+    assert out.truncated.tolist() == [True, True] and not out.terminated.any()
+    assert task.state.t.tolist() == [0, 0]
+    # the returned observation is that of the new episode
+    assert torch.allclose(out.obs, task.observe(task.state))
+    assert not torch.allclose(task.state.quad.p, out.next_quad.p)
+    assert torch.allclose(out.next_quad.p, torch.tensor([[0.0, 0.0, 1.0], [1.0, 1.0, 1.5]]), atol=1e-3)
+
+
+def test_truncation_without_auto_reset_keeps_state():
+    task = make_task(2, grad="none", delay=0.03)
+    _set_state(task, [[0.0, 0.0, 1.0], [1.0, 1.0, 1.5]])
+    task.state = task.state._replace(t=torch.tensor([148, 10]))
+    hover = task.u_hover.expand(2, 4).clone()
+    out = task.step(hover, auto_reset=False)
+    assert out.truncated.tolist() == [False, False]
+    out = task.step(hover, auto_reset=False)
+    assert out.truncated.tolist() == [True, False]
+    assert task.state.t.tolist() == [150, 12]
+
+
+# ------------------------------------------------------------------------------- resets
+@pytest.mark.parametrize("init,tilt,vel,omega", [("default", 0.1, 0.1, 0.1), ("throw", 0.3, 2.0, 2.0)])
+def test_reset_distribution_bounds(init, tilt, vel, omega):
+    task = make_task(1, grad="none", randomize=True, dtype=F64)
+    n = 4000
+    s = task.sample_initial(n=n, init=init)
+    q = s.quad
+    lo, hi = task.box_low + 0.5, task.box_high - 0.5
+    assert ((q.p >= lo) & (q.p <= hi)).all()
+    assert torch.allclose(q.p.amin(0), lo, atol=0.05) and torch.allclose(q.p.amax(0), hi, atol=0.05)
+    eye = torch.eye(3, dtype=F64)
+    assert torch.allclose(q.R @ q.R.transpose(-1, -2), eye.expand(n, 3, 3), atol=1e-12)
+    rpy = matrix_to_euler_zyx(q.R)
+    bound = tilt * math.pi
+    assert (rpy[:, :2].abs() <= bound + 1e-9).all()
+    assert (rpy[:, :2].abs().amax(0) > 0.95 * bound).all()
+    assert rpy[:, 2].abs().max() > 0.95 * math.pi
+    assert q.v.std().item() == pytest.approx(vel, rel=0.05)
+    assert q.omega.std().item() == pytest.approx(omega, rel=0.05)
+    assert torch.allclose(q.motor, torch.full((n, 4), math.sqrt(0.2 * 9.81 / (4 * 2e-7)), dtype=F64))
+    assert torch.equal(q.acc, torch.zeros(n, 3, dtype=F64))
+    assert torch.equal(s.t, torch.zeros(n, dtype=torch.long))
+    assert torch.equal(s.u_hist, task.u_hover.expand(n, task.history, 4))
+    assert ((s.thrust_scale >= 0.95) & (s.thrust_scale <= 1.05)).all()
+    assert ((s.drag_scale >= 0.5) & (s.drag_scale <= 1.5)).all()
+    assert s.thrust_scale.max() - s.thrust_scale.min() > 0.09
+    assert (s.drag_scale.amax(0) - s.drag_scale.amin(0) > 0.9).all()
+
+
+def test_reset_without_randomization_is_nominal():
+    task = make_task(1, grad="none", randomize=False)
+    s = task.sample_initial(n=500)
+    assert torch.equal(s.thrust_scale, torch.ones(500, 1))
+    assert torch.equal(s.drag_scale, torch.ones(500, 3))
+
+
+def test_task_init_from_config():
+    task = make_task(1, grad="none", task_overrides={"init": "throw"})
+    s = task.sample_initial(n=3000)
+    assert s.quad.v.std().item() == pytest.approx(2.0, rel=0.1)
+
+
+def _rollout(task: HoverTask, steps: int, seed: int = 0) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    obs = [task.observe(task.state)]
+    for _ in range(steps):
+        a = task.u_hover + torch.randn(task.num_envs, 4, generator=gen, dtype=task.dtype) * torch.tensor([3.0, 2.0, 2.0, 1.0])
+        out = task.step(a, auto_reset=True)
+        obs += [out.obs, out.reward, task.state.thrust_scale]
+    return obs
+
+
+def test_same_seed_same_rollout_different_seed_differs():
+    a = _rollout(make_task(4, grad="none", randomize=True, seed=7, task_overrides={"init": "throw"}), 25)
+    b = _rollout(make_task(4, grad="none", randomize=True, seed=7, task_overrides={"init": "throw"}), 25)
+    c = _rollout(make_task(4, grad="none", randomize=True, seed=8, task_overrides={"init": "throw"}), 25)
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert not torch.equal(a[0], c[0])
+    assert not all(torch.equal(x, y) for x, y in zip(a, c))
+
+
+def test_seed_method_reproduces_initial_states():
+    task = make_task(3, grad="none", randomize=True)
+    task.seed(123)
+    s1 = task.sample_initial()
+    task.seed(123)
+    s2 = task.sample_initial()
+    assert torch.equal(s1.quad.p, s2.quad.p) and torch.equal(s1.drag_scale, s2.drag_scale)
+
+
+@pytest.mark.parametrize("grad", ["simple", "full"])
+def test_partial_reset_keeps_autograd_history(grad):
+    task = make_task(3, grad=grad, delay=0.0, dtype=F64)
+    _set_state(task, [[0.0, 0.0, 1.0], [0.5, 0.5, 1.2], [-0.5, 0.2, 0.8]])
+    a0 = (task.u_hover + torch.tensor([1.0, 0.3, -0.2, 0.1], dtype=F64)).expand(3, 4).clone().requires_grad_()
+    task.step(a0, auto_reset=False)
+    task.reset(mask=torch.tensor([True, False, False]))
+    assert task.state.t.tolist() == [0, 1, 1]
+    out = task.step(task.u_hover.expand(3, 4).clone(), auto_reset=False)
+    (g,) = torch.autograd.grad(out.reward.sum(), a0, retain_graph=True)
+    assert torch.isfinite(g).all()
+    assert torch.count_nonzero(g[0]) == 0            # the reset row forgot its past
+    assert (g[1:].abs().sum(-1) > 0).all()           # the other rows still reach their actions
+    # the position of the kept rows depends on a0 through the dynamics (not only via u_prev)
+    (gp,) = torch.autograd.grad(out.next_quad.p[1:].sum(), a0)
+    assert gp[1:].abs().sum() > 0
+
+
+def test_detach_cuts_history():
+    task = make_task(2, grad="simple", delay=0.0, dtype=F64)
+    a = task.u_hover.expand(2, 4).clone().requires_grad_()
+    task.step(a, auto_reset=False)
+    assert task.state.quad.p.requires_grad
+    task.detach_()
+    assert not task.state.quad.p.requires_grad and not task.state.u_hist.requires_grad
+
+
+def test_grad_none_builds_no_graph():
+    task = make_task(2, grad="none", delay=0.03)
+    a = (task.u_hover + 1.0).expand(2, 4).clone().requires_grad_()
+    out = task.step(a, auto_reset=False)
+    assert not out.reward.requires_grad and not out.obs.requires_grad
+    assert not task.state.quad.p.requires_grad and not task.state.u_hist.requires_grad
+
+
+def test_given_reset_state_validation():
+    task = make_task(2, grad="none")
+    with pytest.raises(NonFiniteError):
+        task.state_from(torch.tensor([[0.0, 0.0, float("nan")], [0.0, 0.0, 1.0]]), torch.eye(3).expand(2, 3, 3))
+    with pytest.raises(ValueError, match="R"):
+        task.state_from(torch.zeros(2, 3), 2.0 * torch.eye(3).expand(2, 3, 3))
+
+
+# ------------------------------------------------------------------------------- observations
+def test_observation_dims():
+    for obs, dim in (("state", 27), ("features", 82)):
+        task = make_task(2, obs=obs, grad="none")
+        assert task.obs_dim == dim
+        assert task.observe(task.state).shape == (2, dim)
+        out = task.step(task.u_hover.expand(2, 4).clone())
+        assert out.obs.shape == (2, dim)
+
+
+def test_state_observation_scaling():
+    task = make_task(2, obs="state", grad="none", delay=0.0, dtype=F64)
+    R1 = rot_z(0.4)
+    p = torch.tensor([[0.0, 0.0, 1.5], [5.0, -5.0, 3.0]], dtype=F64)
+    v = torch.tensor([[10.0, -5.0, 0.0], [0.0, 1.0, -20.0]], dtype=F64)
+    task.reset(state=task.state_from(p, torch.stack((torch.eye(3, dtype=F64), R1)), v))
+    obs = task.observe(task.state)
+    c_lo, c_hi = 4 * 2e-7 * 150 ** 2 / 0.2, 4 * 3.5 / 0.2
+    c_hover = 2 * (9.81 - c_lo) / (c_hi - c_lo) - 1
+    hover_scaled = [c_hover, 0.0, 0.0, 0.0]
+    exp0 = [0.0, 0.0, 0.0] + torch.eye(3, dtype=F64).flatten().tolist() + [1.0, -0.5, 0.0] + hover_scaled * 3
+    exp1 = [1.0, -1.0, 1.0] + R1.flatten().tolist() + [0.0, 0.1, -2.0] + hover_scaled * 3
+    assert torch.allclose(obs, torch.tensor([exp0, exp1], dtype=F64), atol=1e-12)
+    # after a step the newest action comes first, scaled by the action bounds
+    a = torch.tensor([[c_hi, 6.0, -6.0, 0.0], [c_lo, -3.0, 3.0, 2.0]], dtype=F64)
+    out = task.step(a, auto_reset=False)
+    assert torch.allclose(out.obs[:, 15:19], torch.tensor([[1.0, 1.0, -1.0, 0.0], [-1.0, -0.5, 0.5, 0.5]], dtype=F64),
+                          atol=1e-12)
+    assert torch.allclose(out.obs[:, 19:27], torch.tensor([hover_scaled * 2] * 2, dtype=F64), atol=1e-12)
+    q = out.next_quad
+    assert torch.allclose(out.obs[:, :3], 2 * (q.p - task.box_low) / (task.box_high - task.box_low) - 1, atol=1e-12)
+    assert torch.allclose(out.obs[:, 3:12], q.R.reshape(2, 9), atol=1e-12)
+    assert torch.allclose(out.obs[:, 12:15], q.v / 10.0, atol=1e-12)
+
+
+def test_feature_observation_values():
+    cam = load_group("camera", "example")
+    feats = load_group("task", "hover")["features"]
+    task = make_task(1, obs="features", grad="none", delay=0.05, dtype=F64)
+    p = torch.tensor([[0.1, -0.2, 1.0]], dtype=F64)
+    R = rot_z(0.3).unsqueeze(0)
+    task.reset(state=task.state_from(p, R))
+
+    def expected(p, R):
+        out = []
+        for x, y in feats:
+            u, v, ok = ds_project_ref(world_to_camera_ref([x, y, 0.0], p, R, cam), cam)
+            out += [u / 1280 * 2 - 1, v / 1280 * 2 - 1] if ok else [-1.0, -1.0]
+        return torch.tensor(out, dtype=F64)
+
+    obs = task.observe(task.state)[0]
+    f0 = expected(p[0], R[0])
+    assert (f0 != -1.0).all()                               # all 7 features visible from here
+    assert torch.allclose(obs[:70], f0.repeat(5), atol=1e-10)   # 5 identical frames after a reset
+    out = task.step(task.u_hover.expand(1, 4).clone() + torch.tensor([[2.0, 1.0, 0.0, 0.0]], dtype=F64),
+                    auto_reset=False)
+    q = out.next_quad
+    f1 = expected(q.p[0], q.R[0])
+    assert torch.allclose(out.obs[0, :14], f1, atol=1e-10)
+    assert torch.allclose(out.obs[0, 14:70], f0.repeat(4), atol=1e-10)
+    assert torch.allclose(out.obs[0, 70:74], task.scale_actions(task.state.u_hist[:, 0])[0], atol=1e-12)
+
+
+def test_feature_observation_finite_when_upside_down():
+    task = make_task(2, obs="features", grad="simple", delay=0.05)
+    p = torch.tensor([[0.0, 0.0, 1.0], [0.5, 0.5, 0.0]])
+    R = torch.stack((torch.diag(torch.tensor([1.0, -1.0, -1.0])), torch.eye(3)))
+    task.reset(state=task.state_from(p, R))
+    a = task.u_hover.expand(2, 4).clone().requires_grad_()
+    out = task.step(a, auto_reset=False)
+    assert torch.isfinite(out.obs).all()
+    assert torch.equal(out.obs[0, :70], torch.full((70,), -1.0))
+    (g,) = torch.autograd.grad(out.obs.sum() + out.reward.sum(), a)
+    assert torch.isfinite(g).all()
+
+
+# ------------------------------------------------------------------------------- bad input / config
+def test_non_finite_action_raises():
+    task = make_task(2, grad="simple")
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        a = task.u_hover.expand(2, 4).clone()
+        a[1, 2] = bad
+        with pytest.raises(NonFiniteError, match="action"):
+            task.step(a)
+
+
+def test_wrong_action_shape_or_dtype_raises():
+    task = make_task(2, grad="simple")
+    with pytest.raises(ValueError, match="action"):
+        task.step(torch.zeros(3, 4))
+    with pytest.raises(ValueError, match="action"):
+        task.step(torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="action"):
+        task.step(torch.zeros(2, 4, dtype=F64))
+
+
+@pytest.mark.parametrize("kwargs,key", [
+    (dict(obs="pixels"), "obs"),
+    (dict(grad="exact"), "grad"),
+    (dict(delay=0.0305), "task.delay"),
+    (dict(delay=-0.01), "task.delay"),
+    (dict(num_envs=0), "num_envs"),
+    (dict(dtype=torch.float16), "dtype"),
+])
+def test_invalid_task_arguments(kwargs, key):
+    args = dict(num_envs=2, obs="state", grad="simple", delay=0.03, compile=False)
+    args.update(kwargs)
+    with pytest.raises(ConfigError) as e:
+        HoverTask(load_group("task", "hover"), load_group("quadrotor", "example"), load_group("camera", "example"),
+                  **args)
+    assert e.value.key == key
+    assert key in str(e.value)
+
+
+@pytest.mark.parametrize("group,change,key", [
+    ("quadrotor", {"mass": -0.2}, "quadrotor.mass"),
+    ("quadrotor", {"inertia": [1e-4, 1e-4]}, "quadrotor.inertia"),
+    ("quadrotor", {"thrust_max": 0.1}, "quadrotor.thrust_max"),
+    ("quadrotor", {"motor_speed_min": 5000.0}, "quadrotor.motor_speed_min"),
+    ("task", {"sim_dt": 0.003}, "task.dt"),
+    ("task", {"init": "drop"}, "task.init"),
+    ("task", {"goal": [0.0, 0.0, 5.0]}, "task.goal"),
+    ("task", {"episode_steps": 0}, "task.episode_steps"),
+])
+def test_invalid_configs_name_the_key(group, change, key):
+    task_cfg = load_group("task", "hover")
+    quad_cfg = load_group("quadrotor", "example")
+    (task_cfg if group == "task" else quad_cfg).update(change)
+    with pytest.raises(ConfigError) as e:
+        HoverTask(task_cfg, quad_cfg, load_group("camera", "example"), 2, delay=0.03, compile=False)
+    assert e.value.key == key
+    assert str(e.value).startswith(key)
+
+
+def test_huber_ref_sanity():
+    assert huber_ref([0.6, 0.8]) == pytest.approx(0.5) and huber_ref([3, 4]) == pytest.approx(4.5)
