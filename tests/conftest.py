@@ -15,7 +15,6 @@ from quadtorch.config import as_container, group_config
 from quadtorch.dynamics import QuadrotorParams, QuadState
 from quadtorch.tasks import HoverTask
 
-torch.set_num_threads(min(2, torch.get_num_threads()))
 
 
 # ---------------------------------------------------------------------------------- configs

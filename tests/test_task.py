@@ -422,3 +422,24 @@ def test_invalid_configs_name_the_key(group, change, key):
 
 def test_huber_ref_sanity():
     assert huber_ref([0.6, 0.8]) == pytest.approx(0.5) and huber_ref([3, 4]) == pytest.approx(4.5)
+
+
+def test_task_full_gradient_gradcheck():
+    """Two control steps of HoverTask(grad="full") against finite differences (float64, 5 ms sub-steps,
+    delay 0.01 s = two sub-intervals per step, near-hover actions so that no clipping is active)."""
+    task = make_task(2, grad="full", delay=0.01, dtype=F64, task_overrides={"sim_dt": 0.005})
+    assert task.schedule.lags == (1, 0) and task.schedule.substeps == (2, 2)
+    p0 = torch.tensor([[0.1, -0.2, 1.1], [0.5, 0.3, 0.9]], dtype=F64)
+    R0 = torch.stack((rot_z(0.3), rot_z(-1.0)))
+    v0 = torch.tensor([[0.3, -0.2, 0.1], [-0.4, 0.2, 0.3]], dtype=F64)
+    w0 = torch.tensor([[0.2, -0.1, 0.3], [0.1, 0.2, -0.2]], dtype=F64)
+    start = task.state_from(p0, R0, v0, w0)
+    gen = torch.Generator().manual_seed(4)
+    a = task.u_hover + torch.tensor([0.5, 0.3, 0.3, 0.3], dtype=F64) * torch.randn(2, 2, 4, generator=gen, dtype=F64)
+
+    def two_steps(a):
+        task.reset(state=start)
+        outs = [task.step(a[:, k], auto_reset=False) for k in range(2)]
+        return torch.cat([torch.cat((o.reward.unsqueeze(-1), o.obs[:, :15]), dim=-1) for o in outs], dim=-1)
+
+    assert torch.autograd.gradcheck(two_steps, (a.requires_grad_(),), eps=1e-6, atol=1e-7, rtol=1e-5)

@@ -185,6 +185,8 @@ class HoverTask:
         self.generator = torch.Generator(device=self.device)
         self.seed(seed)
         self._compiled = bool(compile)
+        if compile:
+            _raise_recompile_limit()
         self._step_fn = torch.compile(self.step_core, dynamic=False) if compile else self.step_core
         self._sample_fn = torch.compile(self._reset_from_noise, dynamic=False) if compile else self._reset_from_noise
         self.state: TaskState = self.reset()
@@ -410,6 +412,18 @@ class HoverTask:
         s = self.state
         self.state = TaskState(s.quad.detach(), s.u_hist.detach(), s.features.detach(), s.t, s.thrust_scale,
                                s.drag_scale)
+
+
+def _raise_recompile_limit(limit: int = 256) -> None:
+    """Every task instance (and grad mode) compiles its own variant of the step; torch's default
+    limit of 8 variants per function would silently fall back to eager in benchmarks and trainers
+    that build several tasks."""
+    cfg = torch._dynamo.config
+    for name in ("recompile_limit", "cache_size_limit"):
+        if hasattr(cfg, name) and getattr(cfg, name) < limit:
+            setattr(cfg, name, limit)
+    if hasattr(cfg, "accumulated_recompile_limit") and cfg.accumulated_recompile_limit < 4 * limit:
+        cfg.accumulated_recompile_limit = 4 * limit
 
 
 def merge_states(mask: Tensor, new: TaskState, old: TaskState) -> TaskState:
