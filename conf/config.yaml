@@ -15,7 +15,7 @@ seed: 0
 device: cpu            # cpu | cuda | cuda:N
 dtype: float32         # float32 | float64
 num_envs: 100          # parallel environments
-iterations: 300        # training iterations (BPTT: one rollout + one gradient step each)
+iterations: 150        # training iterations (BPTT: one rollout + one gradient step each)
 compile: true          # torch.compile the simulator step (and policy)
 threads: null          # torch.set_num_threads; null keeps torch's default
 resume: null           # path of a checkpoint to continue from

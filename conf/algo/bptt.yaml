@@ -1,6 +1,7 @@
 # Back-propagation through time in the differentiable simulator (paper, "Policy Optimization").
 name: bptt
 grad: simple            # simple: surrogate gradients | full: autodiff through the 1 kHz model
+grad_full_from: null    # switch to full-model gradients from this iteration on (null: never)
 lr: 1.0e-2              # Adam learning rate (obs-specific value in algo_obs/)
 lr_schedule: cosine     # cosine | constant
 lr_decay_iterations: ${iterations}   # cosine decay length

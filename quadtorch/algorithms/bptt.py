@@ -60,6 +60,11 @@ class BPTT:
         if a.grad not in ("simple", "full"):
             raise ConfigError("algo.grad", f"BPTT needs simulator gradients: 'simple' or 'full', got {a.grad!r}")
         task.grad = a.grad
+        self.grad_mode = a.grad
+        # optional switch to full-model gradients from this iteration on (null: never)
+        self.full_from = a.get("grad_full_from")
+        if self.full_from is not None and (not isinstance(self.full_from, int) or self.full_from < 0):
+            raise ConfigError("algo.grad_full_from", f"must be a non-negative iteration or null, got {self.full_from!r}")
         self.window = int(a.window) if a.get("window") is not None else task.episode_steps
         if not 1 <= self.window:
             raise ConfigError("algo.window", f"must be a positive number of steps, got {self.window}")
@@ -93,13 +98,26 @@ class BPTT:
         return ret
 
     def warmup(self) -> None:
-        """Run the compiled step forward and backward once (no parameter update)."""
-        ret = self.rollout(steps=2)
-        (-ret.mean()).backward()
-        self.optimizer.zero_grad(set_to_none=True)
+        """Run the compiled step forward and backward once per gradient mode (no parameter update)."""
+        state = self.task.generator.get_state()
+        modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
+        for mode in modes:
+            self.task.grad = mode
+            ret = self.rollout(steps=2)
+            (-ret.mean()).backward()
+            self.optimizer.zero_grad(set_to_none=True)
+        self.task.grad = self.grad_mode
+        self.task.generator.set_state(state)
         self._started = False
 
+    def grad_for(self, iteration: int) -> str:
+        """Gradient mode of an iteration (``algo.grad``, or ``full`` from ``algo.grad_full_from`` on)."""
+        if self.full_from is not None and iteration >= self.full_from:
+            return "full"
+        return self.grad_mode
+
     def train_iteration(self, iteration: int) -> dict[str, float]:
+        self.task.grad = self.grad_for(iteration)
         ret = self.rollout()
         loss = -ret.mean()
         self.optimizer.zero_grad(set_to_none=True)

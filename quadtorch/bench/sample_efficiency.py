@@ -1,0 +1,75 @@
+"""BPTT against PPO: samples and wall time to the paper's reward targets.
+
+    python -m quadtorch.bench.sample_efficiency obs=state            # CPU scale
+    python -m quadtorch.bench.sample_efficiency obs=features scale=paper device=cuda
+
+Both algorithms run with the same seeds, environment count and shared evaluation (the fixed
+evaluation set of ``conf/eval``); for each target (-15, -11, -7, -5.3) the first evaluation that
+reaches it gives the env samples and the training wall time ("never" when none does). Writes
+``table.md``, ``results.json``, ``curves_samples.png``, ``curves_time.png`` and TensorBoard
+events into ``out``. Scales and their settings: ``conf/experiment/sample_efficiency.yaml``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from quadtorch.bench.common import as_list, curve_xy, run_training, scale_overrides, write_json
+from quadtorch.bench.targets import crossings, paper_table
+
+
+def run(cfg: DictConfig) -> dict:
+    from quadtorch.evaluation.plots import learning_curve_figure, save_figure
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    targets = [float(t) for t in cfg.targets]
+    algos = as_list(cfg.algos)
+    common = [f"obs={cfg.obs}", f"device={cfg.device}"] + scale_overrides(cfg, cfg.obs, "common")
+    runs: dict[str, list[dict]] = {a: [] for a in algos}
+    for seed in cfg.seeds:
+        for algo in algos:
+            overrides = common + [f"algo={algo}", f"seed={seed}", "progress=false"] + \
+                scale_overrides(cfg, cfg.obs, algo) + as_list(cfg.extra)
+            runs[algo].append(run_training(overrides, out / f"{algo}_seed{seed}"))
+    results = {a: crossings([r["curve"] for r in runs[a]], targets) for a in algos}
+    table = paper_table(results, targets, algos)
+    summaries = {a: [r["summary"] for r in runs[a]] for a in algos}
+    header = (f"Sample efficiency, {cfg.obs} observations, scale {cfg.scale}: "
+              f"{summaries[algos[0]][0]['num_envs']} environments, seeds {list(cfg.seeds)}; "
+              "samples in millions and training wall time (evaluation excluded) to the first evaluation "
+              "whose return reaches the target; means over seeds.")
+    final = "\n".join(f"- {a.upper()}: final evaluation return "
+                      + ", ".join(f"{s['final_eval_return']:.2f}" for s in summaries[a])
+                      + f"; samples {summaries[a][0]['env_steps'] / 1e6:.2f} M; wall time "
+                      + ", ".join(f"{s['wall_time_s']:.0f} s" for s in summaries[a]) for a in algos)
+    (out / "table.md").write_text(f"{header}\n\n{table}\n\n{final}\n")
+    write_json(out / "results.json", {"obs": cfg.obs, "scale": cfg.scale, "seeds": list(cfg.seeds),
+                                      "targets": {a: {str(t): v for t, v in results[a].items()} for a in algos},
+                                      "summaries": summaries})
+    for x, label, name in (("env_steps", "env samples", "curves_samples.png"),
+                           ("wall_time_s", "training wall time [s]", "curves_time.png")):
+        fig = learning_curve_figure({a.upper(): [curve_xy(r["curve"], x) for r in runs[a]] for a in algos}, label,
+                                    targets, title=f"{cfg.obs}: evaluation return")
+        if x == "env_steps":
+            fig.axes[0].set_xscale("log")
+        from torch.utils.tensorboard import SummaryWriter
+        w = SummaryWriter(str(out / "tb"))
+        w.add_figure(f"sample_efficiency/{name[:-4]}", fig)
+        w.add_text("sample_efficiency/table", table)
+        w.close()
+        save_figure(fig, str(out / name))
+    print(table)
+    print(final)
+    return results
+
+
+@hydra.main(config_path="../../conf", config_name="experiment/sample_efficiency", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,224 @@
+"""Simulation speed: steps per second of 150-step rollouts (paper, Table I).
+
+    python -m quadtorch.bench.sim_speed --envs 1,10,100,1000,10000 \
+        --modes sim,rollout,simple,full --device cpu --json speed.json
+
+Modes:
+  * ``sim``: the simulator alone under a constant hover command (no policy, no graph);
+  * ``rollout``: the paper's 512x512 MLP policy in the loop, no gradients;
+  * ``simple``: BPTT with surrogate gradients: rollout + backward pass of the mean return;
+  * ``full``: BPTT with autodiff through every 1 ms step of the full model.
+
+Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
+the default config, after warm-up runs that trigger ``torch.compile``; the median of
+``--repeats`` timed rollouts is reported. Peak memory is, on CUDA, ``max_memory_allocated``
+above the memory held before the rollout and, on the CPU, the growth of the peak resident set
+(``VmHWM`` after resetting it through ``/proc/self/clear_refs``) during the rollout.
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import torch
+
+from quadtorch.config import as_container, group_config, resolve_device
+from quadtorch.policies import MLPPolicy
+from quadtorch.tasks import HoverTask
+
+MODES = ("sim", "rollout", "simple", "full")
+GRAD = {"sim": "none", "rollout": "none", "simple": "simple", "full": "full"}
+
+
+def machine_description(device: torch.device) -> str:
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}"
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}"
+
+
+def _rss_kb(field: str) -> int | None:
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+class PeakMemory:
+    """Peak memory growth (MB) inside a ``with`` block."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.mb = float("nan")
+
+    def __enter__(self):
+        gc.collect()
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+            torch.cuda.reset_peak_memory_stats(self.device)
+            self.base = torch.cuda.memory_allocated(self.device)
+        else:
+            try:
+                with open("/proc/self/clear_refs", "w") as f:
+                    f.write("5")
+                self.base = _rss_kb("VmRSS")
+            except OSError:
+                self.base = None
+        return self
+
+    def __exit__(self, *exc):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+            self.mb = (torch.cuda.max_memory_allocated(self.device) - self.base) / 2 ** 20
+        elif self.base is not None:
+            peak = _rss_kb("VmHWM")
+            self.mb = max(peak - self.base, 0) / 1024 if peak is not None else float("nan")
+        return False
+
+
+def make_task(envs: int, mode: str, device: torch.device, dtype: torch.dtype, compile: bool, seed: int = 0) -> HoverTask:
+    return HoverTask(as_container(group_config("task", "hover")), as_container(group_config("quadrotor", "example")),
+                     as_container(group_config("camera", "example")), num_envs=envs, obs="state", grad=GRAD[mode],
+                     device=device, dtype=dtype, seed=seed, delay=float(group_config("obs", "state").delay),
+                     compile=compile)
+
+
+def make_rollout(task: HoverTask, policy: MLPPolicy | None, mode: str, steps: int):
+    hover = task.u_hover.expand(task.num_envs, 4).contiguous()
+    params = list(policy.parameters()) if policy is not None else []
+
+    def rollout() -> None:
+        task.reset()
+        obs = task.observe(task.state)
+        ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
+        for _ in range(steps):
+            out = task.step(hover if policy is None else policy(obs))
+            ret = ret + out.reward
+            obs = out.obs
+        if mode in ("simple", "full"):
+            (-ret.mean()).backward()
+            for p in params:
+                p.grad = None
+        if task.device.type == "cuda":
+            torch.cuda.synchronize(task.device)
+
+    return rollout
+
+
+def run_cell(envs: int, mode: str, device: torch.device, dtype: torch.dtype, steps: int, repeats: int,
+             compile: bool, hidden: list[int]) -> dict:
+    task = make_task(envs, mode, device, dtype, compile)
+    policy = None
+    if mode != "sim":
+        policy = MLPPolicy(task.obs_dim, hidden, task.u_hover).to(device=device, dtype=dtype)
+    rollout = make_rollout(task, policy, mode, steps)
+    ctx = torch.no_grad() if mode in ("sim", "rollout") else torch.enable_grad()
+    with ctx:
+        t0 = time.perf_counter()
+        rollout()                     # compile + warm-up
+        warm = time.perf_counter() - t0
+        rollout()
+        times = []
+        mem = float("nan")
+        for i in range(repeats):
+            if i == 0:
+                with PeakMemory(device) as pm:
+                    s = time.perf_counter()
+                    rollout()
+                    times.append(time.perf_counter() - s)
+                mem = pm.mb
+            else:
+                s = time.perf_counter()
+                rollout()
+                times.append(time.perf_counter() - s)
+    t = statistics.median(times)
+    return {"envs": envs, "mode": mode, "steps_per_s": envs * steps / t, "peak_mem_mb": mem,
+            "rollout_s": t, "warmup_s": warm}
+
+
+def markdown_table(rows: list[dict], envs: list[int], modes: list[str], machine: str) -> str:
+    by = {(r["envs"], r["mode"]): r for r in rows}
+    lines = [f"Machine: {machine}", "",
+             "| envs | " + " | ".join(f"{m} steps/s | {m} peak MB" for m in modes) + " |",
+             "|---|" + "---|---|" * len(modes)]
+    for n in envs:
+        cells = []
+        for m in modes:
+            r = by.get((n, m))
+            if r is None:
+                cells += ["—", "—"]
+            elif "error" in r:
+                cells += [r["error"], "—"]
+            else:
+                cells += [f"{r['steps_per_s']:,.0f}", f"{r['peak_mem_mb']:,.1f}"]
+        lines.append(f"| {n:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--envs", default="1,10,100,1000,10000", help="comma-separated environment counts")
+    ap.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {MODES}")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    ap.add_argument("--steps", type=int, default=150, help="policy steps per rollout")
+    ap.add_argument("--repeats", type=int, default=3, help="timed rollouts per cell (median reported)")
+    ap.add_argument("--hidden", default="512,512", help="hidden layer widths of the policy")
+    ap.add_argument("--no-compile", dest="compile", action="store_false", help="run eagerly (no torch.compile)")
+    ap.add_argument("--json", default=None, help="write the results to this JSON file")
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    dtype = torch.float32 if args.dtype == "float32" else torch.float64
+    envs = [int(x) for x in args.envs.split(",") if x]
+    modes = [m for m in args.modes.split(",") if m]
+    for m in modes:
+        if m not in MODES:
+            ap.error(f"--modes: unknown mode {m!r}; choose from {MODES}")
+    hidden = [int(x) for x in args.hidden.split(",") if x]
+    machine = machine_description(device)
+    rows = []
+    for n in envs:
+        for m in modes:
+            try:
+                r = run_cell(n, m, device, dtype, args.steps, args.repeats, args.compile, hidden)
+            except (torch.OutOfMemoryError, MemoryError, RuntimeError) as e:  # noqa: PERF203
+                if "memory" not in str(e).lower() and not isinstance(e, (torch.OutOfMemoryError, MemoryError)):
+                    raise
+                r = {"envs": n, "mode": m, "steps_per_s": None, "peak_mem_mb": None, "error": "out of memory"}
+            rows.append(r)
+            if "error" in r:
+                print(f"envs={n:>6} {m:>8}: out of memory", file=sys.stderr, flush=True)
+            else:
+                print(f"envs={n:>6} {m:>8}: {r['steps_per_s']:>12,.0f} steps/s  peak {r['peak_mem_mb']:>9,.1f} MB"
+                      f"  (warm-up {r['warmup_s']:.1f} s)", file=sys.stderr, flush=True)
+            gc.collect()
+    print(markdown_table(rows, envs, modes, machine))
+    if args.json:
+        tmp = args.json + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump([dict(r, machine=machine, compile=args.compile, steps=args.steps) for r in rows], f, indent=2)
+        os.replace(tmp, args.json)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

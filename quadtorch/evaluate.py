@@ -1,0 +1,82 @@
+"""Fly a trained policy on the evaluation set: ``python -m quadtorch.evaluate checkpoint=PATH``.
+
+Loads ``checkpoint.pt`` of a run (it stores the run's full config), rebuilds the policy, flies
+the 3 s and the 10 s evaluation and prints their metrics as JSON; plots (3D and top-down
+trajectories, position error over time) go to ``out`` (default: ``<run dir>/evaluation/``).
+Further ``key=value`` arguments override the stored config, e.g. ``eval.num_envs=1024``,
+``eval.init=throw`` (the recovery stress test), ``task.randomize=false`` or ``device=cuda``.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from functools import partial
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from quadtorch.config import make_task
+from quadtorch.errors import ConfigError
+from quadtorch.evaluation import Evaluator
+from quadtorch.evaluation.plots import save_figure, trajectory_figure
+
+
+def load_policy(checkpoint: str | Path, overrides: list[str] | None = None):
+    """``(cfg, task, act)`` for a run checkpoint: ``act(obs)`` gives deterministic actions."""
+    from quadtorch.training import build_algorithm, build_policy
+
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise ConfigError("checkpoint", f"no checkpoint at {str(path)!r}")
+    ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
+    cfg = OmegaConf.create(ckpt["config"])
+    if overrides:
+        OmegaConf.set_struct(cfg, True)
+        try:
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(overrides))
+        except Exception as e:  # omegaconf raises several types for unknown keys
+            raise ConfigError("override", str(e).splitlines()[0]) from None
+    torch.manual_seed(int(cfg.seed))
+    task = make_task(cfg, grad=cfg.algo.grad)
+    policy = build_policy(cfg, task)
+    algo = build_algorithm(cfg, task, policy)
+    state = ckpt["algorithm"]
+    state = {k: v for k, v in state.items() if k != "task_rng"} if "task_rng" in state else state
+    algo.load_state_dict({**algo.state_dict(), **state})
+    return cfg, task, algo.act
+
+
+def main(argv: list[str] | None = None) -> dict:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = dict(a.split("=", 1) for a in argv if a.split("=", 1)[0] in ("checkpoint", "out"))
+    overrides = [a for a in argv if a.split("=", 1)[0] not in ("checkpoint", "out")]
+    for a in overrides:
+        if "=" not in a:
+            raise SystemExit(f"error: arguments are key=value, got {a!r}")
+    if "checkpoint" not in args:
+        raise SystemExit("usage: python -m quadtorch.evaluate checkpoint=PATH [out=DIR] [key=value ...]")
+    try:
+        cfg, task, act = load_policy(args["checkpoint"], overrides)
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
+    out = Path(args.get("out", Path(args["checkpoint"]).parent / "evaluation"))
+    out.mkdir(parents=True, exist_ok=True)
+    evaluator = Evaluator(cfg.eval, partial(make_task, cfg))
+    report = {}
+    for seconds in (float(cfg.eval.seconds), float(cfg.eval.long_seconds)):
+        res = evaluator.run(act, seconds=seconds)
+        tag = f"{seconds:g}s"
+        report[tag] = {k: round(v, 5) for k, v in res.metrics().items()}
+        save_figure(trajectory_figure(res, task.goal.tolist(), task.dt,
+                                      f"{tag} evaluation ({cfg.algo.name}, {cfg.obs.type}): return "
+                                      f"{res.mean_return:.2f}, success {100 * res.success_rate:.0f}%"),
+                    str(out / f"trajectories_{tag}.png"))
+    (out / "metrics.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps(report, indent=2))
+    print(f"plots: {out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
