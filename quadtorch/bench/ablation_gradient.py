@@ -63,10 +63,11 @@ def run(cfg: DictConfig) -> dict:
             runs[mode].append(run_training(base + [f"algo.grad={mode}", f"seed={seed}"], out / f"{mode}_seed{seed}"))
     # speed and memory of both modes at the experiment's environment count
     from quadtorch.config import load_config
-    n_envs = int(load_config(base).num_envs)
+    run_cfg = load_config(base)
+    n_envs = int(run_cfg.num_envs)
     dev = torch.device(cfg.device)
-    speed = {m: run_cell(n_envs, m, dev, torch.float32, 150, 3, True, [int(h) for h in load_config(base).policy.hidden])
-             for m in ("simple", "full")}
+    speed = {m: run_cell(n_envs, m, dev, torch.float32, int(run_cfg.task.episode_steps), 3, bool(run_cfg.compile),
+                         [int(h) for h in run_cfg.policy.hidden]) for m in ("simple", "full")}
     # gradient agreement at initialisation and after training (the simple run's and the full run's policies)
     cos = {}
     seed0 = int(cfg.seeds[0])

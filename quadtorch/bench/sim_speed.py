@@ -12,12 +12,14 @@ Modes:
 Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
 the default config, after warm-up runs that trigger ``torch.compile``; the median of
 ``--repeats`` timed rollouts is reported. Peak memory is, on CUDA, ``max_memory_allocated``
-above the memory held before the rollout and, on the CPU, the growth of the peak resident set
-(``VmHWM`` after resetting it through ``/proc/self/clear_refs``) during the rollout.
+above the memory held before the rollout and, on the CPU, the heap memory in use (glibc
+``mallinfo2``: arena plus mmapped blocks) at the end of the forward pass — where the autograd
+graph of a BPTT rollout is largest — above the memory in use before the rollout.
 """
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import json
 import os
@@ -50,60 +52,65 @@ def machine_description(device: torch.device) -> str:
     return f"{cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}"
 
 
-def _rss_kb(field: str) -> int | None:
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                 "keepcost")]
+
+
+def heap_in_use() -> int | None:
+    """Bytes allocated through malloc and still in use (``uordblks + hblkhd``), or ``None``."""
     try:
-        for line in open("/proc/self/status"):
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallinfo2.restype = _MallInfo2
+    except (OSError, AttributeError):
         return None
-    return None
+    info = libc.mallinfo2()
+    return int(info.uordblks + info.hblkhd)
 
 
 class PeakMemory:
-    """Peak memory growth (MB) inside a ``with`` block."""
+    """Memory growth (MB) between :meth:`start` and :meth:`mark` (CPU) or the CUDA peak."""
 
     def __init__(self, device: torch.device):
         self.device = device
         self.mb = float("nan")
+        self.base = None
 
-    def __enter__(self):
+    def start(self) -> None:
         gc.collect()
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
             torch.cuda.reset_peak_memory_stats(self.device)
             self.base = torch.cuda.memory_allocated(self.device)
         else:
-            try:
-                with open("/proc/self/clear_refs", "w") as f:
-                    f.write("5")
-                self.base = _rss_kb("VmRSS")
-            except OSError:
-                self.base = None
-        return self
+            self.base = heap_in_use()
 
-    def __exit__(self, *exc):
+    def mark(self) -> None:
+        """Called at the end of the forward pass of the rollout."""
+        if self.base is None:
+            return
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
             self.mb = (torch.cuda.max_memory_allocated(self.device) - self.base) / 2 ** 20
-        elif self.base is not None:
-            peak = _rss_kb("VmHWM")
-            self.mb = max(peak - self.base, 0) / 1024 if peak is not None else float("nan")
-        return False
+        else:
+            now = heap_in_use()
+            self.mb = max(now - self.base, 0) / 2 ** 20 if now is not None else float("nan")
 
 
-def make_task(envs: int, mode: str, device: torch.device, dtype: torch.dtype, compile: bool, seed: int = 0) -> HoverTask:
+def make_task(envs: int, mode: str, device: torch.device, dtype: torch.dtype, compile: bool, seed: int = 0,
+              dynamic: bool = False) -> HoverTask:
     return HoverTask(as_container(group_config("task", "hover")), as_container(group_config("quadrotor", "example")),
                      as_container(group_config("camera", "example")), num_envs=envs, obs="state", grad=GRAD[mode],
                      device=device, dtype=dtype, seed=seed, delay=float(group_config("obs", "state").delay),
-                     compile=compile)
+                     compile=compile, dynamic=dynamic)
 
 
 def make_rollout(task: HoverTask, policy: MLPPolicy | None, mode: str, steps: int):
     hover = task.u_hover.expand(task.num_envs, 4).contiguous()
     params = list(policy.parameters()) if policy is not None else []
 
-    def rollout() -> None:
+    def rollout(memory: PeakMemory | None = None) -> None:
         task.reset()
         obs = task.observe(task.state)
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
@@ -111,6 +118,8 @@ def make_rollout(task: HoverTask, policy: MLPPolicy | None, mode: str, steps: in
             out = task.step(hover if policy is None else policy(obs))
             ret = ret + out.reward
             obs = out.obs
+        if memory is not None:
+            memory.mark()
         if mode in ("simple", "full"):
             (-ret.mean()).backward()
             for p in params:
@@ -122,8 +131,8 @@ def make_rollout(task: HoverTask, policy: MLPPolicy | None, mode: str, steps: in
 
 
 def run_cell(envs: int, mode: str, device: torch.device, dtype: torch.dtype, steps: int, repeats: int,
-             compile: bool, hidden: list[int]) -> dict:
-    task = make_task(envs, mode, device, dtype, compile)
+             compile: bool, hidden: list[int], dynamic: bool = False) -> dict:
+    task = make_task(envs, mode, device, dtype, compile, dynamic=dynamic)
     policy = None
     if mode != "sim":
         policy = MLPPolicy(task.obs_dim, hidden, task.u_hover).to(device=device, dtype=dtype)
@@ -133,15 +142,15 @@ def run_cell(envs: int, mode: str, device: torch.device, dtype: torch.dtype, ste
         t0 = time.perf_counter()
         rollout()                     # compile + warm-up
         warm = time.perf_counter() - t0
-        rollout()
         times = []
         mem = float("nan")
         for i in range(repeats):
             if i == 0:
-                with PeakMemory(device) as pm:
-                    s = time.perf_counter()
-                    rollout()
-                    times.append(time.perf_counter() - s)
+                pm = PeakMemory(device)
+                pm.start()
+                s = time.perf_counter()
+                rollout(pm)
+                times.append(time.perf_counter() - s)
                 mem = pm.mb
             else:
                 s = time.perf_counter()
@@ -181,6 +190,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--repeats", type=int, default=3, help="timed rollouts per cell (median reported)")
     ap.add_argument("--hidden", default="512,512", help="hidden layer widths of the policy")
     ap.add_argument("--no-compile", dest="compile", action="store_false", help="run eagerly (no torch.compile)")
+    ap.add_argument("--dynamic", action="store_true",
+                    help="compile one kernel for all batch sizes (fewer compilations, same code path)")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     args = ap.parse_args(argv)
@@ -199,7 +210,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for n in envs:
         for m in modes:
             try:
-                r = run_cell(n, m, device, dtype, args.steps, args.repeats, args.compile, hidden)
+                r = run_cell(n, m, device, dtype, args.steps, args.repeats, args.compile, hidden, args.dynamic)
             except (torch.OutOfMemoryError, MemoryError, RuntimeError) as e:  # noqa: PERF203
                 if "memory" not in str(e).lower() and not isinstance(e, (torch.OutOfMemoryError, MemoryError)):
                     raise

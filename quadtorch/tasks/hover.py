@@ -93,12 +93,14 @@ class HoverTask:
         delay: command delay in seconds; ``None`` takes ``task_cfg.delay``.
         randomize: per-episode domain randomisation; ``None`` takes ``task_cfg.randomize``.
         compile: wrap the step in ``torch.compile``.
+        dynamic: ``torch.compile``'s ``dynamic``: ``False`` specialises on ``num_envs`` (fastest),
+            ``True`` compiles one kernel for every batch size (benchmarks over many sizes).
     """
 
     def __init__(self, task_cfg: Mapping[str, Any], quad_cfg: Mapping[str, Any], camera_cfg: Mapping[str, Any] | None,
                  num_envs: int, obs: str = "state", grad: str = "simple", device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32, seed: int = 0, delay: float | None = None,
-                 randomize: bool | None = None, compile: bool = False):
+                 randomize: bool | None = None, compile: bool = False, dynamic: bool | None = False):
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ConfigError("num_envs", f"must be a positive integer, got {num_envs!r}")
         if obs not in OBS_MODES:
@@ -187,8 +189,8 @@ class HoverTask:
         self._compiled = bool(compile)
         if compile:
             _raise_recompile_limit()
-        self._step_fn = torch.compile(self.step_core, dynamic=False) if compile else self.step_core
-        self._sample_fn = torch.compile(self._reset_from_noise, dynamic=False) if compile else self._reset_from_noise
+        self._step_fn = torch.compile(self.step_core, dynamic=dynamic) if compile else self.step_core
+        self._sample_fn = torch.compile(self._reset_from_noise, dynamic=dynamic) if compile else self._reset_from_noise
         self.state: TaskState = self.reset()
 
     # ------------------------------------------------------------------ set-up helpers

@@ -1,0 +1,108 @@
+"""Experiment scripts: target-crossing logic on synthetic curves, and tiny end-to-end runs."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from quadtorch.bench.targets import crossings, first_crossing, fmt_time, paper_table
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _curve(returns, steps=1000, dt=2.0):
+    return [{"iteration": i, "env_steps": i * steps, "wall_time_s": i * dt, "eval_return": r}
+            for i, r in enumerate(returns)]
+
+
+def test_never_reached():
+    assert first_crossing(_curve([-20, -18, -16]), -15.0) is None
+
+
+def test_reached_at_first_evaluation():
+    c = first_crossing(_curve([-10, -9]), -11.0)
+    assert c == {"env_steps": 0.0, "wall_time_s": 0.0, "iteration": 0.0}
+
+
+def test_reached_then_lost_counts_the_first_crossing():
+    c = first_crossing(_curve([-20, -14, -18, -13]), -15.0)
+    assert c["iteration"] == 1 and c["env_steps"] == 1000 and c["wall_time_s"] == 2.0
+
+
+def test_equal_to_target_counts_and_nan_is_ignored():
+    assert first_crossing(_curve([float("nan"), -7.0]), -7.0)["iteration"] == 1
+
+
+def test_crossings_means_only_when_all_seeds_reach():
+    res = crossings([_curve([-20, -10]), _curve([-20, -20, -10])], targets=(-11.0, -5.3))
+    assert res[-11.0]["reached"] == 2 and res[-11.0]["env_steps"] == pytest.approx(1500.0)
+    assert res[-11.0]["wall_time_s"] == pytest.approx(3.0)
+    assert res[-5.3]["reached"] == 0 and res[-5.3]["env_steps"] is None
+    part = crossings([_curve([-20, -10]), _curve([-20, -20])], targets=(-11.0,))
+    assert part[-11.0]["reached"] == 1 and part[-11.0]["env_steps"] is None
+
+
+def test_paper_table_layout():
+    res = {"ppo": crossings([_curve([-20, -14])], (-15.0, -5.3)),
+           "bptt": crossings([_curve([-16, -5], steps=2_000_000, dt=65.0)], (-15.0, -5.3))}
+    table = paper_table(res, (-15.0, -5.3))
+    lines = table.splitlines()
+    assert lines[0].startswith("| reward target | PPO samples [M] | BPTT samples [M]")
+    assert lines[2] == "| -15 | 0.00 | 2.00 | 0:02.0 | 1:05.0 |"
+    assert lines[3] == "| -5.3 | never | 2.00 | never | 1:05.0 |"
+    assert fmt_time(125.0) == "2:05.0"
+
+
+TINY = ["extra=[compile=false,num_envs=4,iterations=1,eval.every=1,eval.num_envs=4,eval.seconds=0.2,"
+        "eval.long_seconds=0.2,policy.hidden=[16,16],algo.critic_hidden=[16,16],task.sim_dt=0.005,"
+        "algo.frames_per_env=10,algo.minibatches=2,algo.epochs=1,threads=2]"]
+
+
+def _run_module(module: str, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    r = subprocess.run([sys.executable, "-m", module, f"out={tmp_path}", "seeds=[0]", *args],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
+def test_sample_efficiency_end_to_end(tmp_path):
+    _run_module("quadtorch.bench.sample_efficiency", tmp_path, "obs=state", *TINY)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert set(res["targets"]) == {"ppo", "bptt"}
+    assert "| reward target |" in (tmp_path / "table.md").read_text()
+    for f in ("curves_samples.png", "curves_time.png"):
+        assert (tmp_path / f).stat().st_size > 0
+    assert list((tmp_path / "tb").glob("events.*"))
+
+
+def test_ablation_pretraining_end_to_end(tmp_path):
+    tiny = [TINY[0][:-1] + ",pretrain.envs=4,pretrain.steps=5,pretrain.epochs=1,pretrain.batch_size=8]"]
+    _run_module("quadtorch.bench.ablation_pretraining", tmp_path, *tiny)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert set(res) >= {"pretrained", "scratch", "pretraining"}
+    assert (tmp_path / "ablation_pretraining.png").stat().st_size > 0
+
+
+def test_ablation_gradient_end_to_end(tmp_path):
+    _run_module("quadtorch.bench.ablation_gradient", tmp_path, *TINY)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert set(res["final_eval_return"]) == {"simple", "full"}
+    for k in ("init", "trained_simple", "trained_full"):
+        assert -1.0 <= res["gradient_cosine"][k]["cosine"] <= 1.0
+    assert res["benchmark"]["simple"]["steps_per_s"] > 0
+    assert (tmp_path / "ablation_gradient.png").stat().st_size > 0
+
+
+def test_local_parallel_launcher_runs_two_jobs(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "train.py"), "-m", "hydra/launcher=local", "seed=0,1",
+                        "compile=false", "num_envs=2", "iterations=1", "eval.every=1", "eval.num_envs=2",
+                        "eval.seconds=0.2", "eval.long_seconds=0.2", "policy.hidden=[8,8]", "threads=1",
+                        "progress=false", "task.sim_dt=0.005", f"hydra.sweep.dir={tmp_path}"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summaries = sorted(tmp_path.glob("*/summary.json"))
+    assert len(summaries) == 2
+    assert {json.loads(p.read_text())["seed"] for p in summaries} == {0, 1}
