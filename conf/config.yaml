@@ -18,6 +18,7 @@ num_envs: 100          # parallel environments
 iterations: 150        # training iterations (BPTT: one rollout + one gradient step each)
 compile: true          # torch.compile the simulator step (and policy)
 threads: null          # torch.set_num_threads; null keeps torch's default
+time_limit_s: null     # stop training once its wall time (evaluation excluded) exceeds this
 resume: null           # path of a checkpoint to continue from
 checkpoint_every: 50   # iterations between checkpoints (the last one is always written)
 export: true           # export the trained policy (TorchScript, observation scaling inside)

@@ -51,6 +51,8 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError("checkpoint_every", f"must be positive, got {cfg.checkpoint_every}")
     if cfg.get("threads") is not None and int(cfg.threads) < 1:
         raise ConfigError("threads", f"must be a positive integer or null, got {cfg.threads}")
+    if cfg.get("time_limit_s") is not None and not float(cfg.time_limit_s) > 0:
+        raise ConfigError("time_limit_s", f"must be a positive number of seconds or null, got {cfg.time_limit_s}")
     if cfg.resume is not None and not Path(str(cfg.resume)).is_file():
         raise ConfigError("resume", f"no checkpoint at {cfg.resume!r}")
 
@@ -179,7 +181,14 @@ class Run:
             from tqdm.auto import tqdm
             bar = tqdm(total=n_iter, initial=self.iteration, desc=f"{cfg.algo.name}/{cfg.obs.type}", dynamic_ncols=True)
         last_eval = None
+        limit = cfg.get("time_limit_s")
         while self.iteration < n_iter:
+            if limit is not None and self.wall_time >= float(limit):
+                n_iter = self.iteration          # stop early: the time budget is spent
+                last_eval = self._evaluate(algo, final=True)
+                self._write_curve()
+                self._checkpoint(algo)
+                break
             start = time.perf_counter()
             m = algo.train_iteration(self.iteration)
             dt = time.perf_counter() - start
