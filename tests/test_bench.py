@@ -56,9 +56,21 @@ def test_paper_table_layout():
     assert fmt_time(125.0) == "2:05.0"
 
 
-TINY = ["extra=[compile=false,num_envs=4,iterations=1,eval.every=1,eval.num_envs=4,eval.seconds=0.2,"
-        "eval.long_seconds=0.2,policy.hidden=[16,16],algo.critic_hidden=[16,16],task.sim_dt=0.005,"
-        "algo.frames_per_env=10,algo.minibatches=2,algo.epochs=1,threads=2]"]
+_TINY_RUN = ["compile=false", "num_envs=4", "iterations=1", "eval.every=1", "eval.num_envs=4", "eval.seconds=0.2",
+             "eval.long_seconds=0.2", "policy.hidden=[16,16]", "task.sim_dt=0.005", "threads=2"]
+_TINY_PPO = ["iterations=1", "algo.critic_hidden=[16,16]", "algo.frames_per_env=10", "algo.minibatches=2", "algo.epochs=1"]
+
+
+def _quoted_list(key: str, items) -> str:
+    """A ``key=[...]`` override of a list of overrides (entries quoted: they hold '=' and brackets)."""
+    return f"{key}=[" + ",".join(f"'{x}'" for x in items) + "]"
+
+
+def _extra(*more: str) -> str:
+    return _quoted_list("extra", (*_TINY_RUN, *more))
+
+
+TINY = [_extra()]
 
 
 def _run_module(module: str, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
@@ -69,7 +81,8 @@ def _run_module(module: str, tmp_path: Path, *args: str) -> subprocess.Completed
 
 
 def test_sample_efficiency_end_to_end(tmp_path):
-    _run_module("quadtorch.bench.sample_efficiency", tmp_path, "obs=state", *TINY)
+    _run_module("quadtorch.bench.sample_efficiency", tmp_path, "obs=state", *TINY,
+                _quoted_list("scales.cpu.state.ppo", _TINY_PPO), _quoted_list("scales.cpu.state.bptt", ["iterations=1"]))
     res = json.loads((tmp_path / "results.json").read_text())
     assert set(res["targets"]) == {"ppo", "bptt"}
     assert "| reward target |" in (tmp_path / "table.md").read_text()
@@ -79,7 +92,7 @@ def test_sample_efficiency_end_to_end(tmp_path):
 
 
 def test_ablation_pretraining_end_to_end(tmp_path):
-    tiny = [TINY[0][:-1] + ",pretrain.envs=4,pretrain.steps=5,pretrain.epochs=1,pretrain.batch_size=8]"]
+    tiny = [_extra("pretrain.envs=4", "pretrain.steps=5", "pretrain.epochs=1", "pretrain.batch_size=8")]
     _run_module("quadtorch.bench.ablation_pretraining", tmp_path, *tiny)
     res = json.loads((tmp_path / "results.json").read_text())
     assert set(res) >= {"pretrained", "scratch", "pretraining"}

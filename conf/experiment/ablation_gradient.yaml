@@ -8,9 +8,9 @@ out: results/ablation_gradient_${scale}
 scales:
   cpu:
     # the paper's setting: 200 iterations, 100 envs, state task
-    common: [obs=state, algo=bptt, algo.grad_full_from=null, num_envs=100, iterations=200, eval.every=10, checkpoint_every=1000]
+    common: ["obs=state", "algo=bptt", "algo.grad_full_from=null", "num_envs=100", "iterations=200", "eval.every=10", "checkpoint_every=1000"]
   paper:
-    common: [obs=state, algo=bptt, algo.grad_full_from=null, num_envs=100, iterations=200, eval.every=10]
+    common: ["obs=state", "algo=bptt", "algo.grad_full_from=null", "num_envs=100", "iterations=200", "eval.every=10"]
 hydra:
   run:
     dir: ${out}/hydra

@@ -1,32 +1,35 @@
 # @package _global_
 # BPTT against PPO: samples and wall time to reward targets (python -m quadtorch.bench.sample_efficiency).
-obs: state                 # state | features
+defaults:
+  - /obs: state            # obs=state | obs=features (the observation group of conf/obs)
+  - _self_
+
 scale: cpu                 # cpu (this 2-core machine) | paper (1000 envs, the paper's networks, a GPU)
 device: cpu
 seeds: [0, 1]
 algos: [ppo, bptt]
 targets: [-15.0, -11.0, -7.0, -5.3]
 extra: []                  # overrides passed to every training run
-out: results/sample_efficiency_${obs}_${scale}
+out: results/sample_efficiency_${obs.type}_${scale}
 scales:
   cpu:
     state:
-      common: [num_envs=256, eval.every=5, checkpoint_every=1000]
-      bptt: [iterations=100]
-      ppo: [iterations=150, policy.hidden=[256,256], algo.critic_hidden=[256,256]]
+      common: ["num_envs=256", "eval.every=5", "checkpoint_every=1000"]
+      bptt: ["iterations=100"]
+      ppo: ["iterations=150", "policy.hidden=[256,256]", "algo.critic_hidden=[256,256]"]
     features:
-      common: [num_envs=256, eval.every=5, checkpoint_every=1000, policy.hidden=[256,256]]
-      bptt: [iterations=150, pretrain.envs=100, pretrain.steps=300, pretrain.epochs=30]
-      ppo: [iterations=100, algo.critic_hidden=[256,256]]
+      common: ["num_envs=256", "eval.every=5", "checkpoint_every=1000", "policy.hidden=[256,256]"]
+      bptt: ["iterations=150", "pretrain.envs=100", "pretrain.steps=300", "pretrain.epochs=30"]
+      ppo: ["iterations=100", "algo.critic_hidden=[256,256]"]
   paper:
     state:
-      common: [num_envs=1000, eval.every=10]
-      bptt: [iterations=1000]
-      ppo: [iterations=1000]
+      common: ["num_envs=1000", "eval.every=10"]
+      bptt: ["iterations=1000"]
+      ppo: ["iterations=1000"]
     features:
-      common: [num_envs=1000, eval.every=10]
-      bptt: [iterations=2000]
-      ppo: [iterations=2000]
+      common: ["num_envs=1000", "eval.every=10"]
+      bptt: ["iterations=2000"]
+      ppo: ["iterations=2000"]
 hydra:
   run:
     dir: ${out}/hydra

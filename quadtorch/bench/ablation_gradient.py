@@ -18,7 +18,7 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from quadtorch.bench.common import as_list, curve_xy, run_training, scale_overrides, write_json
+from quadtorch.bench.common import as_list, paired_curves_figure, run_training, scale_overrides, write_json
 
 
 def gradient_cosine(overrides: list[str], policy_state: dict | None, seed: int) -> dict[str, float]:
@@ -51,9 +51,6 @@ def gradient_cosine(overrides: list[str], policy_state: dict | None, seed: int) 
 
 def run(cfg: DictConfig) -> dict:
     from quadtorch.bench.sim_speed import run_cell
-    from quadtorch.evaluation.plots import save_figure
-    import matplotlib.pyplot as plt
-
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     base = [f"device={cfg.device}", "progress=false"] + scale_overrides(cfg, "common") + as_list(cfg.extra)
@@ -76,20 +73,10 @@ def run(cfg: DictConfig) -> dict:
         ckpt = torch.load(Path(runs[mode][0]["out"]) / "checkpoint.pt", map_location="cpu", weights_only=False)
         cos[f"trained_{mode}"] = gradient_cosine(base, ckpt["algorithm"]["policy"], seed0)
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    for mode, color in (("simple", "tab:blue"), ("full", "tab:orange")):
-        for i, r in enumerate(runs[mode]):
-            for ax, x in ((axes[0], "iteration"), (axes[1], "wall_time_s")):
-                xs, ys = curve_xy(r["curve"], x)
-                ax.plot(xs, ys, color=color, alpha=0.8, label=f"{mode} gradients" if i == 0 else None)
-    for ax, label in ((axes[0], "iteration"), (axes[1], "training wall time [s]")):
-        for t in (-15, -11, -7, -5.3):
-            ax.axhline(t, color="gray", lw=0.6, ls=":")
-        ax.set_xlabel(label); ax.set_ylabel("evaluation return"); ax.grid(alpha=0.3); ax.legend()
-        ax.set_ylim(bottom=max(ax.get_ylim()[0], -20))
-    fig.suptitle("BPTT: simple-model (surrogate) vs full-model gradients")
-    fig.tight_layout()
-    save_figure(fig, str(out / "ablation_gradient.png"))
+    paired_curves_figure({f"{m} gradients": runs[m] for m in ("simple", "full")},
+                         {"simple gradients": "tab:blue", "full gradients": "tab:orange"},
+                         (("iteration", "iteration"), ("wall_time_s", "training wall time [s]")),
+                         "BPTT: simple-model (surrogate) vs full-model gradients", out / "ablation_gradient.png", floor=-20)
 
     summ = {m: [r["summary"] for r in runs[m]] for m in runs}
     per_iter = {m: sum(s["wall_time_s"] / s["iterations"] for s in summ[m]) / len(summ[m]) for m in summ}

@@ -14,13 +14,10 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from quadtorch.bench.common import as_list, curve_xy, run_training, scale_overrides, write_json
+from quadtorch.bench.common import as_list, paired_curves_figure, run_training, scale_overrides, write_json
 
 
 def run(cfg: DictConfig) -> dict:
-    import matplotlib.pyplot as plt
-    from quadtorch.evaluation.plots import save_figure
-
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     base = ["obs=features", "algo=bptt", f"device={cfg.device}", "progress=false"] + \
@@ -29,20 +26,10 @@ def run(cfg: DictConfig) -> dict:
     for seed in cfg.seeds:
         for name, flag in (("pretrained", "true"), ("scratch", "false")):
             runs[name].append(run_training(base + [f"pretrain.enabled={flag}", f"seed={seed}"], out / f"{name}_seed{seed}"))
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    for name, color in (("pretrained", "tab:green"), ("scratch", "tab:gray")):
-        for i, r in enumerate(runs[name]):
-            for ax, x in ((axes[0], "env_steps"), (axes[1], "wall_time_s")):
-                xs, ys = curve_xy(r["curve"], x)
-                ax.plot(xs, ys, color=color, alpha=0.85, label=f"{name}" if i == 0 else None)
-    for ax, label in ((axes[0], "env samples"), (axes[1], "training wall time [s] (pretraining excluded)")):
-        for t in (-15, -11, -7, -5.3):
-            ax.axhline(t, color="gray", lw=0.6, ls=":")
-        ax.set_xlabel(label); ax.set_ylabel("evaluation return"); ax.grid(alpha=0.3); ax.legend()
-        ax.set_ylim(bottom=max(ax.get_ylim()[0], -25))
-    fig.suptitle("feature-based BPTT with and without state-representation pretraining")
-    fig.tight_layout()
-    save_figure(fig, str(out / "ablation_pretraining.png"))
+    paired_curves_figure(runs, {"pretrained": "tab:green", "scratch": "tab:gray"},
+                         (("env_steps", "env samples"), ("wall_time_s", "training wall time [s] (pretraining excluded)")),
+                         "feature-based BPTT with and without state-representation pretraining",
+                         out / "ablation_pretraining.png")
     summ = {k: [r["summary"] for r in v] for k, v in runs.items()}
     keys = ("final_eval_return", "best_eval_return", "success_rate", "success_rate_10s", "crash_rate")
     result = {k: {m: [s[m] for s in summ[k]] for m in keys} for k in summ}

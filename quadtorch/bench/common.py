@@ -60,3 +60,26 @@ def write_json(path: str | Path, data: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, default=float))
     os.replace(tmp, path)
+
+
+def paired_curves_figure(runs: dict[str, list[dict]], colors: dict[str, str], axes_spec: Sequence[tuple[str, str]],
+                         title: str, path: str | Path, targets: Sequence[float] = (-15, -11, -7, -5.3),
+                         floor: float = -25.0) -> None:
+    """One panel per ``(curve key, axis label)`` in ``axes_spec``, every run of every method drawn."""
+    import matplotlib.pyplot as plt
+    from quadtorch.evaluation.plots import save_figure
+
+    fig, axes = plt.subplots(1, len(axes_spec), figsize=(6 * len(axes_spec), 4.2), squeeze=False)
+    for name, method_runs in runs.items():
+        for i, r in enumerate(method_runs):
+            for ax, (x, _) in zip(axes[0], axes_spec):
+                xs, ys = curve_xy(r["curve"], x)
+                ax.plot(xs, ys, color=colors[name], alpha=0.85, label=name if i == 0 else None)
+    for ax, (_, label) in zip(axes[0], axes_spec):
+        for t in targets:
+            ax.axhline(t, color="gray", lw=0.6, ls=":")
+        ax.set_xlabel(label); ax.set_ylabel("evaluation return"); ax.grid(alpha=0.3); ax.legend()
+        ax.set_ylim(bottom=max(ax.get_ylim()[0], floor))
+    fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, str(path))

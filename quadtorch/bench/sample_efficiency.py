@@ -27,17 +27,18 @@ def run(cfg: DictConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     targets = [float(t) for t in cfg.targets]
     algos = as_list(cfg.algos)
-    common = [f"obs={cfg.obs}", f"device={cfg.device}"] + scale_overrides(cfg, cfg.obs, "common")
+    obs = cfg.obs.type
+    common = [f"obs={obs}", f"device={cfg.device}"] + scale_overrides(cfg, obs, "common")
     runs: dict[str, list[dict]] = {a: [] for a in algos}
     for seed in cfg.seeds:
         for algo in algos:
             overrides = common + [f"algo={algo}", f"seed={seed}", "progress=false"] + \
-                scale_overrides(cfg, cfg.obs, algo) + as_list(cfg.extra)
+                scale_overrides(cfg, obs, algo) + as_list(cfg.extra)
             runs[algo].append(run_training(overrides, out / f"{algo}_seed{seed}"))
     results = {a: crossings([r["curve"] for r in runs[a]], targets) for a in algos}
     table = paper_table(results, targets, algos)
     summaries = {a: [r["summary"] for r in runs[a]] for a in algos}
-    header = (f"Sample efficiency, {cfg.obs} observations, scale {cfg.scale}: "
+    header = (f"Sample efficiency, {obs} observations, scale {cfg.scale}: "
               f"{summaries[algos[0]][0]['num_envs']} environments, seeds {list(cfg.seeds)}; "
               "samples in millions and training wall time (evaluation excluded) to the first evaluation "
               "whose return reaches the target; means over seeds.")
@@ -46,13 +47,13 @@ def run(cfg: DictConfig) -> dict:
                       + f"; samples {summaries[a][0]['env_steps'] / 1e6:.2f} M; wall time "
                       + ", ".join(f"{s['wall_time_s']:.0f} s" for s in summaries[a]) for a in algos)
     (out / "table.md").write_text(f"{header}\n\n{table}\n\n{final}\n")
-    write_json(out / "results.json", {"obs": cfg.obs, "scale": cfg.scale, "seeds": list(cfg.seeds),
+    write_json(out / "results.json", {"obs": obs, "scale": cfg.scale, "seeds": list(cfg.seeds),
                                       "targets": {a: {str(t): v for t, v in results[a].items()} for a in algos},
                                       "summaries": summaries})
     for x, label, name in (("env_steps", "env samples", "curves_samples.png"),
                            ("wall_time_s", "training wall time [s]", "curves_time.png")):
         fig = learning_curve_figure({a.upper(): [curve_xy(r["curve"], x) for r in runs[a]] for a in algos}, label,
-                                    targets, title=f"{cfg.obs}: evaluation return")
+                                    targets, title=f"{obs}: evaluation return")
         if x == "env_steps":
             fig.axes[0].set_xscale("log")
         from torch.utils.tensorboard import SummaryWriter
