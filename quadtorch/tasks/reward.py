@@ -23,14 +23,16 @@ def huber_norm(x: Tensor, delta: float = 1.0) -> Tensor:
 
 @dataclass(frozen=True)
 class HoverReward:
-    position: float = 0.2
-    position_scale: float = 5.0
-    velocity: float = 0.1
-    body_rate: float = 0.1
-    action: float = 0.5
-    action_change: float = 0.01
-    huber_delta: float = 1.0
-    crash_penalty: bool = True
+    """Weights of the reward terms; values come from ``task.reward`` in ``conf/task/hover.yaml``."""
+
+    position: float
+    position_scale: float
+    velocity: float
+    body_rate: float
+    action: float
+    action_change: float
+    huber_delta: float
+    crash_penalty: bool
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any], prefix: str = "task.reward") -> "HoverReward":
