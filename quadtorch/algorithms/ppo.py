@@ -247,7 +247,7 @@ class PPO:
         """With ``compile=True``: trigger the compilation of the task's step and reset sampling on a
         hover command, then restore the task's state and generator (the result is unchanged)."""
         task = self.task
-        if not getattr(task, "_compiled", False):
+        if not task.compiled:
             return
         state, gen = task.state, task.generator.get_state()
         with torch.no_grad():

@@ -186,7 +186,7 @@ class HoverTask:
         self._obs_affine = self.observation_affine()
         self.generator = torch.Generator(device=self.device)
         self.seed(seed)
-        self._compiled = bool(compile)
+        self.compiled = bool(compile)
         if compile:
             _raise_recompile_limit()
         self._step_fn = torch.compile(self.step_core, dynamic=dynamic) if compile else self.step_core
@@ -303,8 +303,19 @@ class HoverTask:
         return self.state
 
     # ------------------------------------------------------------------ observation
+    @staticmethod
+    def _to_unit(low: Tensor, high: Tensor) -> tuple[Tensor, Tensor]:
+        """``(scale, offset)`` mapping ``[low, high]`` to ``[-1, 1]``."""
+        scale = 2.0 / (high - low)
+        return scale, -1.0 - low * scale
+
     def scale_actions(self, u: Tensor) -> Tensor:
-        return 2.0 * (u - self.action_low) / (self.action_high - self.action_low) - 1.0
+        scale, offset = self._to_unit(self.action_low, self.action_high)
+        return u * scale + offset
+
+    def scale_position(self, p: Tensor) -> Tensor:
+        scale, offset = self._to_unit(self.box_low, self.box_high)
+        return p * scale + offset
 
     def raw_observation(self, state: TaskState) -> Tensor:
         """Unscaled observation ``[N, obs_dim]``: physical units (state) or normalised pixels (features)."""
@@ -323,13 +334,12 @@ class HoverTask:
         nominal lies in ``[-1, 1]``.
         """
         t = dict(device=self.device, dtype=self.dtype)
-        a_scale = 2.0 / (self.action_high - self.action_low)
-        a_offset = -1.0 - self.action_low * a_scale
+        a_scale, a_offset = self._to_unit(self.action_low, self.action_high)
         parts_s, parts_o = [], []
         if self.obs_mode == "state":
-            p_scale = 2.0 / (self.box_high - self.box_low)
+            p_scale, p_offset = self._to_unit(self.box_low, self.box_high)
             parts_s += [p_scale, torch.ones(9, **t), torch.full((3,), 1.0 / self.v_bound, **t)]
-            parts_o += [-1.0 - self.box_low * p_scale, torch.zeros(9, **t), torch.zeros(3, **t)]
+            parts_o += [p_offset, torch.zeros(9, **t), torch.zeros(3, **t)]
         else:
             n_feat = self.n_frames * self.feature_points.shape[0] * 2
             parts_s.append(torch.ones(n_feat, **t))
@@ -347,8 +357,7 @@ class HoverTask:
         """The 15-value regression target of pretraining: ``[p scaled to the box, vec(R), v / v_bound]``."""
         q = (self.state if state is None else state).quad
         n = q.p.shape[0]
-        p = 2.0 * (q.p - self.box_low) / (self.box_high - self.box_low) - 1.0
-        return torch.cat((p, q.R.reshape(n, 9), q.v / self.v_bound), dim=-1)
+        return torch.cat((self.scale_position(q.p), q.R.reshape(n, 9), q.v / self.v_bound), dim=-1)
 
     # ------------------------------------------------------------------ step
     def clip_action(self, action: Tensor) -> Tensor:
