@@ -46,13 +46,15 @@ def cam_cfg() -> dict:
 
 def make_task(num_envs: int = 2, obs: str = "state", grad: str = "simple", dtype=torch.float32,
               delay: float | None = None, randomize: bool = False, seed: int = 0,
-              task_overrides: dict | None = None, quad_overrides: dict | None = None) -> HoverTask:
+              task_overrides: dict | None = None, quad_overrides: dict | None = None,
+              cam_overrides: dict | None = None) -> HoverTask:
     """A :class:`HoverTask` from the YAML configs (never compiled)."""
     task_cfg = load_group("task", "hover")
     task_cfg.update(task_overrides or {})
     quad_cfg = load_group("quadrotor", "example")
     quad_cfg.update(quad_overrides or {})
     cam_cfg = load_group("camera", "example")
+    cam_cfg.update(cam_overrides or {})
     if delay is None:
         delay = float(group_config("obs", obs).delay)
     return HoverTask(task_cfg, quad_cfg, cam_cfg, num_envs, obs=obs, grad=grad, dtype=dtype, delay=delay,
@@ -127,11 +129,11 @@ def ds_project_ref(X, cam: dict) -> tuple[float, float, bool]:
     den = alpha * d2 + (1.0 - alpha) * (xi * d1 + z)
     w1 = alpha / (1.0 - alpha) if alpha <= 0.5 else (1.0 - alpha) / alpha
     w2 = (w1 + xi) / math.sqrt(2.0 * w1 * xi + xi * xi + 1.0)
-    if not (z > 0 and z > -w2 * d1) or den <= 0:
+    if den <= 0:
         return float("nan"), float("nan"), False
     u = cam["fx"] * x / den + cam["cx"]
     v = cam["fy"] * y / den + cam["cy"]
-    valid = 0 <= u < cam["width"] and 0 <= v < cam["height"]
+    valid = z > 0 and z > -w2 * d1 and 0 <= u < cam["width"] and 0 <= v < cam["height"]
     return u, v, valid
 
 

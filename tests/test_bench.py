@@ -85,7 +85,9 @@ def test_sample_efficiency_end_to_end(tmp_path):
                 _quoted_list("scales.cpu.state.ppo", _TINY_PPO), _quoted_list("scales.cpu.state.bptt", ["iterations=1"]))
     res = json.loads((tmp_path / "results.json").read_text())
     assert set(res["targets"]) == {"ppo", "bptt"}
-    assert "| reward target |" in (tmp_path / "table.md").read_text()
+    table = (tmp_path / "table.md").read_text()
+    assert "| reward target |" in table
+    assert "- -15: " in table and "- -5.3: " in table            # BPTT's share of PPO's samples and time
     for f in ("curves_samples.png", "curves_time.png"):
         assert (tmp_path / f).stat().st_size > 0
     assert list((tmp_path / "tb").glob("events.*"))
@@ -119,3 +121,41 @@ def test_local_parallel_launcher_runs_two_jobs(tmp_path):
     summaries = sorted(tmp_path.glob("*/summary.json"))
     assert len(summaries) == 2
     assert {json.loads(p.read_text())["seed"] for p in summaries} == {0, 1}
+
+
+def test_ratio_lines():
+    from quadtorch.bench.sample_efficiency import ratio_lines
+    res = {"bptt": {-7.0: {"env_steps": 1e6, "wall_time_s": 10.0}, -5.3: {"env_steps": 2e6, "wall_time_s": 20.0},
+                    -3.0: {"env_steps": None, "wall_time_s": None}, -15.0: {"env_steps": 0.0, "wall_time_s": 0.0}},
+           "ppo": {-7.0: {"env_steps": 8e6, "wall_time_s": 400.0}, -5.3: {"env_steps": None, "wall_time_s": None},
+                   -3.0: {"env_steps": None, "wall_time_s": None}, -15.0: {"env_steps": 0.0, "wall_time_s": 0.0}}}
+    lines = ratio_lines(res, [-7.0, -5.3, -3.0, -15.0]).splitlines()
+    assert lines[0] == "- -7: BPTT used 12.5% of PPO's samples and 2.5% of its time"
+    assert lines[1].startswith("- -5.3: PPO did not reach it") and "2.00 M samples" in lines[1]
+    assert lines[2] == "- -3: BPTT did not reach it with every seed"
+    assert lines[3] == "- -15: PPO's untrained policy already reaches it (BPTT: 0.00 M samples)"
+
+
+def test_feature_probe_end_to_end(tmp_path):
+    """DAgger from an (untrained, exported) state policy into a feature student, tiny scale."""
+    import torch
+
+    from conftest import make_task
+    from quadtorch.policies import MLPPolicy, export_policy
+
+    task = make_task(2, obs="state", grad="none")
+    teacher = export_policy(MLPPolicy(task.obs_dim, [8], task.u_hover), task, str(tmp_path / "teacher.pt"))
+    extra = _quoted_list("extra", ["compile=false", "eval.num_envs=4", "eval.seconds=0.2", "eval.long_seconds=0.2",
+                                   "policy.hidden=[16,16]", "task.sim_dt=0.005", "task.episode_steps=5", "threads=2"])
+    r = subprocess.run([sys.executable, "-m", "quadtorch.bench.feature_probe", f"out={tmp_path / 'probe'}",
+                        f"teacher={teacher}", "num_envs=4", "rounds=2", "epochs=2", "batch_size=8", extra],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((tmp_path / "probe" / "results.json").read_text())
+    assert [row["dataset"] for row in res["rounds"]] == [20, 40]     # 4 envs x 5 steps per round, aggregated
+    assert all(torch.isfinite(torch.tensor(row["fit_loss"])) for row in res["rounds"])
+    assert -1e3 < res["teacher_metrics"]["eval_return"] <= 0
+    assert (tmp_path / "probe" / "feature_probe.png").stat().st_size > 0
+    bad = subprocess.run([sys.executable, "-m", "quadtorch.bench.feature_probe", f"out={tmp_path / 'bad'}",
+                          f"teacher={tmp_path / 'missing.pt'}"], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert bad.returncode != 0 and "teacher" in bad.stderr

@@ -15,7 +15,13 @@ F64 = torch.float64
 
 @pytest.fixture
 def cam64():
+    """The example camera with its default ``out_of_view: project``."""
     return DoubleSphereCamera.from_config(load_group("camera", "example"), dtype=F64)
+
+
+@pytest.fixture
+def cam64_mask():
+    return DoubleSphereCamera.from_config(dict(load_group("camera", "example"), out_of_view="mask"), dtype=F64)
 
 
 def _features(dtype=F64):
@@ -61,21 +67,23 @@ def test_known_point_by_hand(cam64):
     assert u == pytest.approx(630.0 - 300.0 / den) and 0 < u < 1280 and 0 < v < 1280
 
 
-def test_projection_matches_reference_on_random_poses(cam64, cam_cfg):
+@pytest.mark.parametrize("mode", ["project", "mask"])
+def test_projection_matches_reference_on_random_poses(cam_cfg, mode):
+    cam = DoubleSphereCamera.from_config(dict(cam_cfg, out_of_view=mode), dtype=F64)
     gen = torch.Generator().manual_seed(0)
     n = 40
     p = torch.cat((4.0 * torch.rand(n, 2, generator=gen, dtype=F64) - 2.0,
                    0.05 + 2.5 * torch.rand(n, 1, generator=gen, dtype=F64)), dim=-1)
     R = random_rotations(n, gen, scale=1.2)
     pts = _features()
-    obs, valid = cam64.observe(pts, p, R)
+    obs, valid = cam.observe(pts, p, R)
     n_valid = 0
     for i in range(n):
         for j in range(pts.shape[0]):
             u, v, ok = ds_project_ref(world_to_camera_ref(pts[j], p[i], R[i], cam_cfg), cam_cfg)
             assert bool(valid[i, j]) == ok, (i, j)
-            if ok:
-                n_valid += 1
+            n_valid += ok
+            if ok or mode == "project":      # project: the formula's value also off the image
                 assert obs[i, j, 0].item() == pytest.approx(u / 1280 * 2 - 1, abs=1e-10)
                 assert obs[i, j, 1].item() == pytest.approx(v / 1280 * 2 - 1, abs=1e-10)
             else:
@@ -83,7 +91,50 @@ def test_projection_matches_reference_on_random_poses(cam64, cam_cfg):
     assert 0 < n_valid < n * pts.shape[0]      # both branches exercised
 
 
-def test_validity_flags(cam64):
+def test_project_mode_is_bounded_over_the_whole_sphere(cam64):
+    """alpha > 0.5: every direction, also behind the camera, lands in a bounded region (SPEC camera)."""
+    gen = torch.Generator().manual_seed(1)
+    X = torch.randn(20000, 3, generator=gen, dtype=F64)
+    uv, valid, defined = cam64._project(X)
+    assert defined.all() and torch.isfinite(uv).all()
+    n = cam64.normalized(uv, defined)
+    assert n.abs().max() < 2.2 < cam64.project_bound          # clip never active for alpha = 0.6
+    assert 0.1 < valid.double().mean() < 0.9
+
+
+def test_project_mode_gradient_flows_off_the_image(cam64, cam64_mask):
+    """Far from the features (5 m off, 1 m up) they are off the image: project mode keeps them
+    and their gradient, mask mode hides both."""
+    p = torch.tensor([[-4.0, -3.0, 1.0]], dtype=F64, requires_grad=True)
+    R = torch.eye(3, dtype=F64).unsqueeze(0)
+    pts = _features()
+    obs, valid = cam64.observe(pts, p, R)
+    assert not valid.any()
+    assert torch.autograd.gradcheck(lambda p: cam64.observe(pts, p, R)[0], (p,), eps=1e-6, atol=1e-7)
+    obs_m, valid_m = cam64_mask.observe(pts, p, R)
+    assert torch.equal(valid, valid_m) and torch.equal(obs_m, torch.full_like(obs_m, -1.0))
+    (g,) = torch.autograd.grad(obs_m.sum(), p)
+    assert torch.count_nonzero(g) == 0
+    (g,) = torch.autograd.grad(obs.sum(), p)
+    assert torch.count_nonzero(g) > 0
+    # the projected value moves continuously with the pose (the policy can steer back)
+    obs2, _ = cam64.observe(pts, p.detach() - torch.tensor([[0.01, 0.0, 0.0]], dtype=F64), R)
+    assert 0 < (obs2 - obs).abs().max() < 0.05
+
+
+def test_project_mode_undefined_points_get_invalid_value():
+    """alpha <= 0.5: the denominator can vanish; those points fall back to invalid_value, finite."""
+    cfg = dict(load_group("camera", "example"), alpha=0.3, xi=-0.5)
+    cam = DoubleSphereCamera.from_config(cfg, dtype=F64)
+    X = torch.tensor([[0.0, 0.0, -1.0], [0.1, 0.2, 1.0]], dtype=F64)
+    uv, valid, defined = cam._project(X)
+    assert defined.tolist() == [False, True] and valid.tolist() == [False, True]
+    n = cam.normalized(uv, defined)
+    assert torch.equal(n[0], torch.full((2,), -1.0, dtype=F64)) and torch.isfinite(n).all()
+
+
+def test_validity_flags(cam64_mask):
+    cam64 = cam64_mask
     X = torch.tensor([
         [0.1, 0.2, 1.0],      # in front, inside the image: valid
         [0.1, 0.2, -1.0],     # behind the camera
@@ -135,28 +186,32 @@ def _degenerate_poses(dtype):
     return p, R
 
 
+@pytest.mark.parametrize("mode", ["project", "mask"])
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
-def test_degenerate_poses_finite_values_and_gradients(dtype):
-    cam = DoubleSphereCamera.from_config(load_group("camera", "example"), dtype=dtype)
+def test_degenerate_poses_finite_values_and_gradients(dtype, mode):
+    cam = DoubleSphereCamera.from_config(dict(load_group("camera", "example"), out_of_view=mode), dtype=dtype)
     p, R = _degenerate_poses(dtype)
     p.requires_grad_()
     R.requires_grad_()
     pts = _features(dtype)
     obs, valid = cam.observe(pts, p, R)
     assert torch.isfinite(obs).all()
-    assert ((obs >= -1.0) & (obs <= 1.0)).all()
+    bound = 1.0 if mode == "mask" else 2.2
+    assert ((obs >= -bound) & (obs <= bound)).all()
     assert not valid[0].any()                 # upside down
     assert not valid[1].any()                 # on the ground: all points at z_c = 0
     assert not valid[2].any()
     assert not valid[8].any()                 # below the ground: features above the camera
-    assert torch.equal(obs[0], torch.full_like(obs[0], -1.0))
+    if mode == "mask":
+        assert torch.equal(obs[0], torch.full_like(obs[0], -1.0))
     # straight above at 1e6 m every feature is (almost) at the principal point
     assert valid[7].all()
     assert torch.allclose(obs[7], torch.tensor([630 / 640 - 1, 390 / 640 - 1], dtype=dtype).expand(7, 2), atol=1e-5)
     w = torch.linspace(0.5, 1.5, obs.numel(), dtype=dtype).reshape(obs.shape)
     gp, gR = torch.autograd.grad((obs * w).sum(), (p, R))
     assert torch.isfinite(gp).all() and torch.isfinite(gR).all()
-    assert torch.count_nonzero(gp[0]) == 0 and torch.count_nonzero(gR[0]) == 0   # invalid points: no gradient
+    if mode == "mask":
+        assert torch.count_nonzero(gp[0]) == 0 and torch.count_nonzero(gR[0]) == 0   # invalid points: no gradient
 
 
 def test_feature_point_just_above_is_valid_and_centred(cam64):
@@ -178,3 +233,7 @@ def test_camera_config_validation(cam_cfg):
     with pytest.raises(ConfigError) as e:
         DoubleSphereCamera.from_config(bad)
     assert e.value.key == "camera.R_cam_body"
+    for key, value in (("out_of_view", "clip"), ("project_bound", 0.0)):
+        with pytest.raises(ConfigError) as e:
+            DoubleSphereCamera.from_config(dict(cam_cfg, **{key: value}))
+        assert e.value.key == f"camera.{key}"

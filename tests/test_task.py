@@ -333,7 +333,8 @@ def test_feature_observation_values():
         out = []
         for x, y in feats:
             u, v, ok = ds_project_ref(world_to_camera_ref([x, y, 0.0], p, R, cam), cam)
-            out += [u / 1280 * 2 - 1, v / 1280 * 2 - 1] if ok else [-1.0, -1.0]
+            assert ok
+            out += [u / 1280 * 2 - 1, v / 1280 * 2 - 1]
         return torch.tensor(out, dtype=F64)
 
     obs = task.observe(task.state)[0]
@@ -349,17 +350,42 @@ def test_feature_observation_values():
     assert torch.allclose(out.obs[0, 70:74], task.scale_actions(task.state.u_hist[:, 0])[0], atol=1e-12)
 
 
-def test_feature_observation_finite_when_upside_down():
-    task = make_task(2, obs="features", grad="simple", delay=0.05)
+@pytest.mark.parametrize("mode", ["project", "mask"])
+def test_feature_observation_finite_when_upside_down(mode):
+    task = make_task(2, obs="features", grad="simple", delay=0.05, cam_overrides={"out_of_view": mode})
     p = torch.tensor([[0.0, 0.0, 1.0], [0.5, 0.5, 0.0]])
     R = torch.stack((torch.diag(torch.tensor([1.0, -1.0, -1.0])), torch.eye(3)))
     task.reset(state=task.state_from(p, R))
     a = task.u_hover.expand(2, 4).clone().requires_grad_()
     out = task.step(a, auto_reset=False)
     assert torch.isfinite(out.obs).all()
-    assert torch.equal(out.obs[0, :70], torch.full((70,), -1.0))
+    if mode == "mask":
+        assert torch.equal(out.obs[0, :70], torch.full((70,), -1.0))
+    else:
+        assert (out.obs[0, :70].abs() < 2.2).all() and (out.obs[0, :70] != -1.0).all()
     (g,) = torch.autograd.grad(out.obs.sum() + out.reward.sum(), a)
     assert torch.isfinite(g).all()
+
+
+@pytest.mark.parametrize("mode", ["project", "mask"])
+def test_off_image_features_in_the_observation(mode):
+    """From a far corner of the initial box the pattern is off the image. ``project`` keeps the
+    projection (different for different positions, with a gradient to the action), ``mask``
+    shows (-1, -1) and no gradient."""
+    task = make_task(2, obs="features", grad="simple", delay=0.0, dtype=F64, cam_overrides={"out_of_view": mode})
+    p = torch.tensor([[-4.5, -4.5, 0.5], [-4.0, -4.5, 0.5]], dtype=F64)
+    task.reset(state=task.state_from(p, torch.eye(3, dtype=F64).expand(2, 3, 3)))
+    _, valid = task.camera.observe(task.feature_points, p, torch.eye(3, dtype=F64).expand(2, 3, 3))
+    assert not valid.any()
+    a = task.u_hover.expand(2, 4).clone() + torch.tensor([0.0, 0.5, 0.5, 0.0], dtype=F64)
+    a.requires_grad_()
+    out = task.step(a, auto_reset=False)
+    feats = out.obs[:, :14]
+    (g,) = torch.autograd.grad(feats.sum(), a)
+    if mode == "mask":
+        assert torch.equal(feats, torch.full_like(feats, -1.0)) and torch.count_nonzero(g) == 0
+    else:
+        assert (feats[0] - feats[1]).abs().max() > 0.01 and torch.count_nonzero(g) > 0
 
 
 # ------------------------------------------------------------------------------- bad input / config

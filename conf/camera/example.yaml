@@ -13,5 +13,10 @@ R_cam_body:
   - [0.0, -1.0, 0.0]
   - [-1.0, 0.0, 0.0]
   - [0.0, 0.0, -1.0]
-# Value given to both normalised coordinates of a feature that is not visible.
-invalid_value: -1.0
+# What the observation holds for a feature outside the image (or behind the camera):
+#   project: its double-sphere projection all the same (finite and bounded for alpha > 0.5,
+#            about [-2.1, 2.1] here), as the authors' reference code observes;
+#   mask:    invalid_value, as a real feature detector would report (no gradient).
+out_of_view: project
+project_bound: 4.0       # |normalised coordinate| clip of the projected values
+invalid_value: -1.0      # value of a masked feature (both coordinates)

@@ -16,11 +16,11 @@ scales:
     state:
       common: ["num_envs=256", "eval.every=5", "checkpoint_every=1000"]
       bptt: ["iterations=100"]
-      ppo: ["iterations=150", "policy.hidden=[256,256]", "algo.critic_hidden=[256,256]"]
+      ppo: ["iterations=250", "policy.hidden=[256,256]", "algo.critic_hidden=[256,256]"]
     features:
       common: ["num_envs=256", "eval.every=5", "checkpoint_every=1000", "policy.hidden=[256,256]"]
       bptt: ["iterations=150", "pretrain.envs=100", "pretrain.steps=300", "pretrain.epochs=30"]
-      ppo: ["iterations=100", "algo.critic_hidden=[256,256]"]
+      ppo: ["iterations=150", "algo.critic_hidden=[256,256]"]
   paper:
     state:
       common: ["num_envs=1000", "eval.every=10"]

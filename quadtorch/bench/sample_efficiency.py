@@ -20,6 +20,24 @@ from quadtorch.bench.common import as_list, curve_xy, run_training, scale_overri
 from quadtorch.bench.targets import crossings, paper_table
 
 
+def ratio_lines(results: dict, targets: list[float]) -> str:
+    """BPTT's share of PPO's samples and time for every target both reached (all seeds)."""
+    lines = []
+    for t in targets:
+        b, p = results["bptt"][t], results["ppo"][t]
+        if b["env_steps"] is None:
+            lines.append(f"- {t:g}: BPTT did not reach it with every seed")
+        elif p["env_steps"] is None:
+            lines.append(f"- {t:g}: PPO did not reach it with every seed; BPTT did "
+                         f"({b['env_steps'] / 1e6:.2f} M samples, {b['wall_time_s']:.1f} s)")
+        elif p["env_steps"] == 0:
+            lines.append(f"- {t:g}: PPO's untrained policy already reaches it (BPTT: {b['env_steps'] / 1e6:.2f} M samples)")
+        else:
+            lines.append(f"- {t:g}: BPTT used {100 * b['env_steps'] / p['env_steps']:.1f}% of PPO's samples "
+                         f"and {100 * b['wall_time_s'] / max(p['wall_time_s'], 1e-9):.1f}% of its time")
+    return "\n".join(lines)
+
+
 def run(cfg: DictConfig) -> dict:
     from quadtorch.evaluation.plots import learning_curve_figure, save_figure
 
@@ -46,6 +64,8 @@ def run(cfg: DictConfig) -> dict:
                       + ", ".join(f"{s['final_eval_return']:.2f}" for s in summaries[a])
                       + f"; samples {summaries[a][0]['env_steps'] / 1e6:.2f} M; wall time "
                       + ", ".join(f"{s['wall_time_s']:.0f} s" for s in summaries[a]) for a in algos)
+    if {"ppo", "bptt"} <= set(algos):
+        final += "\n" + ratio_lines(results, targets)
     (out / "table.md").write_text(f"{header}\n\n{table}\n\n{final}\n")
     write_json(out / "results.json", {"obs": obs, "scale": cfg.scale, "seeds": list(cfg.seeds),
                                       "targets": {a: {str(t): v for t, v in results[a].items()} for a in algos},

@@ -319,12 +319,18 @@ class HoverTask:
 
     def raw_observation(self, state: TaskState) -> Tensor:
         """Unscaled observation ``[N, obs_dim]``: physical units (state) or normalised pixels (features)."""
+        if self.obs_mode == "state":
+            return self.raw_state_observation(state)
         n = state.t.shape[0]
         actions = state.u_hist[:, : self.n_actions_obs].reshape(n, -1)
-        if self.obs_mode == "state":
-            q = state.quad
-            return torch.cat((q.p, q.R.reshape(n, 9), q.v, actions), dim=-1)
         return torch.cat((state.features.reshape(n, -1), actions), dim=-1)
+
+    def raw_state_observation(self, state: TaskState) -> Tensor:
+        """The state task's unscaled observation ``[p, vec(R), v, last actions]`` in any obs mode
+        (what a state-based teacher policy flies on, see :mod:`quadtorch.algorithms.distill`)."""
+        n = state.t.shape[0]
+        q = state.quad
+        return torch.cat((q.p, q.R.reshape(n, 9), q.v, state.u_hist[:, : self.n_actions_obs].reshape(n, -1)), dim=-1)
 
     def observation_affine(self) -> tuple[Tensor, Tensor]:
         """``(scale, offset)`` with ``observation = raw * scale + offset``, each ``[obs_dim]``.
