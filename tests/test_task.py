@@ -324,7 +324,7 @@ def test_state_observation_scaling():
 def test_feature_observation_values():
     cam = load_group("camera", "example")
     feats = load_group("task", "hover")["features"]
-    task = make_task(1, obs="features", grad="none", delay=0.05, dtype=F64)
+    task = make_task(1, obs="features", grad="none", delay=0.05, dtype=F64, task_overrides={"feature_history": "frames"})
     p = torch.tensor([[0.1, -0.2, 1.0]], dtype=F64)
     R = rot_z(0.3).unsqueeze(0)
     task.reset(state=task.state_from(p, R))
@@ -350,9 +350,30 @@ def test_feature_observation_values():
     assert torch.allclose(out.obs[0, 70:74], task.scale_actions(task.state.u_hist[:, 0])[0], atol=1e-12)
 
 
+def test_feature_history_differences():
+    """``differences``: newest frame, then gain * (frame_k - frame_k+1); actions untouched."""
+    kw = dict(obs="features", grad="none", delay=0.05, dtype=F64, seed=3)
+    frames = make_task(2, **kw, task_overrides={"feature_history": "frames"})
+    diffs = make_task(2, **kw, task_overrides={"feature_history": "differences", "feature_difference_gain": 10.0})
+    assert diffs.feature_history == "differences" and frames.observation_mix() is None
+    a = frames.u_hover.expand(2, 4) + torch.tensor([[1.0, 0.5, -0.5, 0.2], [-1.0, -0.3, 0.4, 0.0]], dtype=F64)
+    for _ in range(4):                      # fill the history with distinct frames
+        o_f = frames.step(a, auto_reset=False).obs
+        o_d = diffs.step(a, auto_reset=False).obs
+    f = o_f[:, :70].reshape(2, 5, 14)
+    assert torch.allclose(o_d[:, :14], f[:, 0], atol=1e-12)
+    assert torch.allclose(o_d[:, 14:70].reshape(2, 4, 14), 10.0 * (f[:, :-1] - f[:, 1:]), atol=1e-10)
+    assert torch.allclose(o_d[:, 70:], o_f[:, 70:], atol=1e-12)
+    assert (o_d[:, 14:70].abs() > 1e-4).any()
+    with pytest.raises(ConfigError) as e:
+        make_task(1, obs="features", grad="none", task_overrides={"feature_history": "deltas"})
+    assert e.value.key == "task.feature_history"
+
+
 @pytest.mark.parametrize("mode", ["project", "mask"])
 def test_feature_observation_finite_when_upside_down(mode):
-    task = make_task(2, obs="features", grad="simple", delay=0.05, cam_overrides={"out_of_view": mode})
+    task = make_task(2, obs="features", grad="simple", delay=0.05, cam_overrides={"out_of_view": mode},
+                     task_overrides={"feature_history": "frames"})
     p = torch.tensor([[0.0, 0.0, 1.0], [0.5, 0.5, 0.0]])
     R = torch.stack((torch.diag(torch.tensor([1.0, -1.0, -1.0])), torch.eye(3)))
     task.reset(state=task.state_from(p, R))
@@ -372,7 +393,8 @@ def test_off_image_features_in_the_observation(mode):
     """From a far corner of the initial box the pattern is off the image. ``project`` keeps the
     projection (different for different positions, with a gradient to the action), ``mask``
     shows (-1, -1) and no gradient."""
-    task = make_task(2, obs="features", grad="simple", delay=0.0, dtype=F64, cam_overrides={"out_of_view": mode})
+    task = make_task(2, obs="features", grad="simple", delay=0.0, dtype=F64, cam_overrides={"out_of_view": mode},
+                     task_overrides={"feature_history": "frames"})
     p = torch.tensor([[-4.5, -4.5, 0.5], [-4.0, -4.5, 0.5]], dtype=F64)
     task.reset(state=task.state_from(p, torch.eye(3, dtype=F64).expand(2, 3, 3)))
     _, valid = task.camera.observe(task.feature_points, p, torch.eye(3, dtype=F64).expand(2, 3, 3))

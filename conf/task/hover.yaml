@@ -28,6 +28,12 @@ action:
   # collective thrust bounds are derived from the vehicle: [4 f_min/m, 4 f_max/m]
 obs_velocity_bound: 10.0        # m/s, velocity scaling of the state observation
 feature_frames: 5               # current + 4 previous frames in the feature observation
+# How the policy sees those frames (the same 70 values, linearly re-expressed):
+#   frames:      newest first, as they are;
+#   differences: the newest frame, then feature_difference_gain * (frame_k - frame_k+1),
+#                so that image motion is an input of its own (docs/design.md).
+feature_history: differences
+feature_difference_gain: 10.0
 action_history: 3               # last actions in the observation
 features:                       # ground points (x, y), z = 0
   - [0.5, 0.5]

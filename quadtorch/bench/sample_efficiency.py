@@ -75,7 +75,9 @@ def run(cfg: DictConfig) -> dict:
         fig = learning_curve_figure({a.upper(): [curve_xy(r["curve"], x) for r in runs[a]] for a in algos}, label,
                                     targets, title=f"{obs}: evaluation return")
         if x == "env_steps":
+            from matplotlib.ticker import NullFormatter
             fig.axes[0].set_xscale("log")
+            fig.axes[0].xaxis.set_minor_formatter(NullFormatter())   # no crowded labels within a decade
         from torch.utils.tensorboard import SummaryWriter
         w = SummaryWriter(str(out / "tb"))
         w.add_figure(f"sample_efficiency/{name[:-4]}", fig)

@@ -66,19 +66,23 @@ class ExportedPolicy(nn.Module):
     ``raw`` is, for the state task, ``[p (m), vec(R) row-major, v (m/s), last 3 actions]`` and, for
     the feature task, ``[5 x 7 normalised feature coordinates (newest frame first), last 3
     actions]``; actions are ``[c (m/s^2), wx, wy, wz (rad/s)]``, newest first. The observation
-    scaling of training and the action limits are stored inside.
+    scaling of training (with the feature-history mix of `task.feature_history`) and the action
+    limits are stored inside.
     """
 
-    def __init__(self, net: nn.Module, obs_scale: Tensor, obs_offset: Tensor, action_low: Tensor, action_high: Tensor):
+    def __init__(self, net: nn.Module, obs_scale: Tensor, obs_offset: Tensor, action_low: Tensor, action_high: Tensor,
+                 obs_mix: Tensor | None = None):
         super().__init__()
         self.net = net
         self.register_buffer("obs_scale", obs_scale.detach().clone())
         self.register_buffer("obs_offset", obs_offset.detach().clone())
+        mix = torch.eye(obs_scale.numel(), dtype=obs_scale.dtype) if obs_mix is None else obs_mix.detach().clone()
+        self.register_buffer("obs_mix_t", mix.T.contiguous())
         self.register_buffer("action_low", action_low.detach().clone())
         self.register_buffer("action_high", action_high.detach().clone())
 
     def forward(self, raw: Tensor) -> Tensor:
-        u = self.net(raw * self.obs_scale + self.obs_offset)
+        u = self.net((raw * self.obs_scale + self.obs_offset) @ self.obs_mix_t)
         return torch.maximum(torch.minimum(u, self.action_high), self.action_low)
 
 
@@ -87,10 +91,11 @@ def export_policy(policy: nn.Module, task, path: str) -> str:
     import copy
 
     scale, offset = task.observation_affine()
+    mix = task.observation_mix()
     inner = policy.net if isinstance(policy, MLPPolicy) else policy   # plain modules script cleanly
     net = copy.deepcopy(inner).to("cpu", torch.float32).eval()
     module = ExportedPolicy(net, scale.cpu().float(), offset.cpu().float(), task.action_low.cpu().float(),
-                            task.action_high.cpu().float())
+                            task.action_high.cpu().float(), None if mix is None else mix.cpu().float())
     scripted = torch.jit.script(module)
     tmp = f"{path}.tmp"
     scripted.save(tmp)

@@ -23,6 +23,7 @@ from quadtorch.tasks.reward import HoverReward
 from quadtorch.utils.rotations import euler_zyx_to_matrix
 
 OBS_MODES = ("state", "features")
+FEATURE_HISTORIES = ("frames", "differences")
 INIT_MODES = ("default", "throw")
 # random numbers per environment and reset: p (3), yaw/pitch/roll (3), thrust (1), drag (3) uniform;
 # v (3), omega (3) normal
@@ -183,7 +184,14 @@ class HoverTask:
         else:
             self.obs_dim = self.n_frames * self.feature_points.shape[0] * 2 + 4 * self.n_actions_obs
 
+        self.feature_history = str(task_cfg.get("feature_history", "frames"))
+        if self.feature_history not in FEATURE_HISTORIES:
+            raise ConfigError("task.feature_history", f"must be one of {FEATURE_HISTORIES}, got {self.feature_history!r}")
+        self.difference_gain = float(task_cfg.get("feature_difference_gain", 1.0))
+        if not self.difference_gain > 0:
+            raise ConfigError("task.feature_difference_gain", f"must be positive, got {self.difference_gain}")
         self._obs_affine = self.observation_affine()
+        self._obs_mix = self.observation_mix()
         self.generator = torch.Generator(device=self.device)
         self.seed(seed)
         self.compiled = bool(compile)
@@ -354,10 +362,35 @@ class HoverTask:
         parts_o += [a_offset] * self.n_actions_obs
         return torch.cat(parts_s), torch.cat(parts_o)
 
+    def observation_mix(self) -> Tensor | None:
+        """Linear map ``[obs_dim, obs_dim]`` applied after the affine (``None``: identity).
+
+        With ``task.feature_history: differences`` the feature history is shown as the newest
+        frame followed by ``feature_difference_gain * (frame_k - frame_{k+1})`` for the older
+        frames: the same 70 values re-expressed, but the image motion (velocity, rotation) that
+        consecutive frames differ by becomes an input of its own instead of a tiny difference
+        between two nearly equal inputs, which gradient steps on the first layer hardly resolve.
+        """
+        if self.obs_mode != "features" or self.feature_history == "frames":
+            return None
+        t = dict(device=self.device, dtype=self.dtype)
+        m = self.feature_points.shape[0] * 2                 # values per frame
+        W = torch.eye(self.obs_dim, **t)
+        for k in range(1, self.n_frames):                    # row block k: gain * (frame_{k-1} - frame_k)
+            rows = slice(k * m, (k + 1) * m)
+            W[rows, rows] = 0.0
+            W[rows, (k - 1) * m:k * m] = self.difference_gain * torch.eye(m, **t)
+            W[rows, k * m:(k + 1) * m] = -self.difference_gain * torch.eye(m, **t)
+        return W
+
     def observe(self, state: TaskState) -> Tensor:
-        """Observation ``[N, obs_dim]`` of a task state (differentiable), see :meth:`observation_affine`."""
+        """Observation ``[N, obs_dim]`` of a task state (differentiable): the raw observation through
+        :meth:`observation_affine`, then :meth:`observation_mix`."""
         scale, offset = self._obs_affine
-        return self.raw_observation(state) * scale + offset
+        obs = self.raw_observation(state) * scale + offset
+        if self._obs_mix is not None:
+            obs = obs @ self._obs_mix.T
+        return obs
 
     def state_targets(self, state: TaskState | None = None) -> Tensor:
         """The 15-value regression target of pretraining: ``[p scaled to the box, vec(R), v / v_bound]``."""
