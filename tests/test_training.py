@@ -178,3 +178,22 @@ def test_evaluate_module_flies_a_checkpoint(tmp_path):
     assert (tmp_path / "ev" / "trajectories_4s.png").stat().st_size > 0
     with pytest.raises(SystemExit):
         evaluate.main([f"checkpoint={tmp_path / 'missing.pt'}"])
+
+
+@pytest.mark.parametrize("history", ["differences", "frames"])
+def test_exported_feature_policy_applies_the_history_mix(tmp_path, history):
+    """The exported module takes raw frames and applies scaling and the feature-history mix itself."""
+    from quadtorch.policies import MLPPolicy, export_policy
+
+    cfg = load_config(["obs=features", "compile=false", f"task.feature_history={history}"])
+    task = make_task(cfg, num_envs=3, grad="none")
+    torch.manual_seed(0)
+    policy = MLPPolicy(task.obs_dim, [32], task.u_hover, out_init_scale=1.0)
+    exported = torch.jit.load(export_policy(policy, task, str(tmp_path / "p.pt")))
+    a = task.u_hover.expand(3, 4) + torch.tensor([[1.0, 0.5, -0.5, 0.2]])
+    for _ in range(5):                                   # distinct frames in the history
+        task.step(a, auto_reset=False)
+    with torch.no_grad():
+        expected = task.clip_action(policy(task.observe(task.state)))
+        got = exported(task.raw_observation(task.state))
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
