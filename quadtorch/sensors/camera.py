@@ -44,13 +44,14 @@ class DoubleSphereCamera:
     width: int
     height: int
     R_cam_body: Tensor          # [3, 3]
-    invalid_value: float = -1.0
-    out_of_view: str = "project"   # project | mask (module docstring)
-    project_bound: float = 4.0
+    invalid_value: float
+    out_of_view: str            # project | mask (module docstring)
+    project_bound: float
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any], device="cpu", dtype=torch.float32, prefix: str = "camera"):
-        for key in ("xi", "alpha", "fx", "fy", "cx", "cy", "width", "height", "R_cam_body"):
+        for key in ("xi", "alpha", "fx", "fy", "cx", "cy", "width", "height", "R_cam_body", "invalid_value",
+                    "out_of_view", "project_bound"):
             if key not in cfg:
                 raise ConfigError(f"{prefix}.{key}", "missing")
         alpha = float(cfg["alpha"])
@@ -63,15 +64,15 @@ class DoubleSphereCamera:
         if R.shape != (3, 3) or not torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-9) \
                 or abs(torch.linalg.det(R).item() - 1.0) > 1e-9:
             raise ConfigError(f"{prefix}.R_cam_body", "must be a 3x3 rotation matrix")
-        mode = str(cfg.get("out_of_view", "project"))
+        mode = str(cfg["out_of_view"])
         if mode not in OUT_OF_VIEW_MODES:
             raise ConfigError(f"{prefix}.out_of_view", f"must be one of {OUT_OF_VIEW_MODES}, got {mode!r}")
-        bound = float(cfg.get("project_bound", 4.0))
+        bound = float(cfg["project_bound"])
         if not bound > 0:
             raise ConfigError(f"{prefix}.project_bound", f"must be positive, got {bound!r}")
         return cls(float(cfg["xi"]), alpha, float(cfg["fx"]), float(cfg["fy"]), float(cfg["cx"]), float(cfg["cy"]),
                    int(cfg["width"]), int(cfg["height"]), R.to(device=device, dtype=dtype),
-                   float(cfg.get("invalid_value", -1.0)), mode, bound)
+                   float(cfg["invalid_value"]), mode, bound)
 
     @property
     def _w2(self) -> float:

@@ -184,14 +184,18 @@ class HoverTask:
         else:
             self.obs_dim = self.n_frames * self.feature_points.shape[0] * 2 + 4 * self.n_actions_obs
 
-        self.feature_history = str(task_cfg.get("feature_history", "frames"))
+        for key in ("feature_history", "feature_difference_gain"):
+            if key not in task_cfg:
+                raise ConfigError(f"task.{key}", "missing")
+        self.feature_history = str(task_cfg["feature_history"])
         if self.feature_history not in FEATURE_HISTORIES:
             raise ConfigError("task.feature_history", f"must be one of {FEATURE_HISTORIES}, got {self.feature_history!r}")
-        self.difference_gain = float(task_cfg.get("feature_difference_gain", 1.0))
+        self.difference_gain = float(task_cfg["feature_difference_gain"])
         if not self.difference_gain > 0:
             raise ConfigError("task.feature_difference_gain", f"must be positive, got {self.difference_gain}")
         self._obs_affine = self.observation_affine()
-        self._obs_mix = self.observation_mix()
+        mix = self.observation_mix()
+        self._obs_mix_t = None if mix is None else mix.T.contiguous()
         self.generator = torch.Generator(device=self.device)
         self.seed(seed)
         self.compiled = bool(compile)
@@ -388,8 +392,8 @@ class HoverTask:
         :meth:`observation_affine`, then :meth:`observation_mix`."""
         scale, offset = self._obs_affine
         obs = self.raw_observation(state) * scale + offset
-        if self._obs_mix is not None:
-            obs = obs @ self._obs_mix.T
+        if self._obs_mix_t is not None:
+            obs = obs @ self._obs_mix_t
         return obs
 
     def state_targets(self, state: TaskState | None = None) -> Tensor:
