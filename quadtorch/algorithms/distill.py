@@ -18,6 +18,7 @@ from typing import Callable
 import torch
 from torch import Tensor, nn
 
+from quadtorch.algorithms.supervised import fit_epochs
 from quadtorch.errors import ConfigError
 from quadtorch.tasks import HoverTask
 
@@ -69,19 +70,10 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
         X = Xn if X is None else torch.cat((X, Xn))
         Y = task.scale_actions(Yn) if Y is None else torch.cat((Y, task.scale_actions(Yn)))
         student.train()
-        n = X.shape[0]
-        for _ in range(epochs):
-            perm = torch.randperm(n, generator=g, device=X.device)
-            total = torch.zeros((), dtype=X.dtype, device=X.device)
-            for i in range(0, n, batch_size):
-                idx = perm[i:i + batch_size]
-                loss = ((task.scale_actions(student(X[idx])) - Y[idx]) ** 2).mean()
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                total = total + loss.detach() * idx.numel()
+        *_, last = fit_epochs(lambda x, y: ((task.scale_actions(student(x)) - y) ** 2).mean(), opt, X, Y,
+                              epochs, batch_size, g)
         student.eval()
-        rec = DaggerRound(r, n, float(total) / n, time.perf_counter() - t0)
+        rec = DaggerRound(r, X.shape[0], last, time.perf_counter() - t0)
         if evaluate is not None:
             rec.metrics = dict(evaluate(student))
         if log is not None:

@@ -17,6 +17,7 @@ import torch
 from omegaconf import DictConfig
 from torch import Tensor, nn
 
+from quadtorch.algorithms.supervised import fit_epochs
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask
@@ -70,30 +71,19 @@ def pretrain_policy(policy: MLPPolicy, task: HoverTask, cfg: DictConfig, generat
     regressor.to(device=X.device, dtype=X.dtype)
     opt = torch.optim.Adam(regressor.parameters(), lr=float(cfg.lr))
     g = generator if generator is not None else torch.Generator(device=X.device).manual_seed(0)
-    n = X.shape[0]
     with torch.no_grad():
         res.initial_loss = float(((regressor(X) - Y) ** 2).mean())
     t1 = time.perf_counter()
-    epoch_iter = range(epochs)
+    losses = fit_epochs(lambda x, y: ((regressor(x) - y) ** 2).mean(), opt, X, Y, epochs, batch, g)
     if progress:
         from tqdm.auto import tqdm
-        epoch_iter = tqdm(epoch_iter, desc="pretrain", leave=False)
-    for epoch in epoch_iter:
-        perm = torch.randperm(n, generator=g, device=X.device)
-        total = torch.zeros((), dtype=X.dtype, device=X.device)
-        for i in range(0, n, batch):
-            idx = perm[i:i + batch]
-            loss = ((regressor(X[idx]) - Y[idx]) ** 2).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total = total + loss.detach() * idx.numel()
-        epoch_loss = float(total) / n
+        losses = tqdm(losses, total=epochs, desc="pretrain", leave=False)
+    for epoch, epoch_loss in enumerate(losses):
         res.losses.append(epoch_loss)
         if log is not None:
             log("pretrain/loss", epoch_loss, epoch)
         if progress:
-            epoch_iter.set_postfix(loss=f"{epoch_loss:.4f}")
+            losses.set_postfix(loss=f"{epoch_loss:.4f}")
     res.train_time_s = time.perf_counter() - t1
     with torch.no_grad():
         res.final_loss = float(((regressor(X) - Y) ** 2).mean())
