@@ -18,7 +18,8 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from quadtorch.bench.common import as_list, paired_curves_figure, run_training, scale_overrides, write_json
+from quadtorch.bench.common import (as_list, paired_curves_figure, run_training, scale_overrides, write_json,
+                                    write_table)
 
 
 def gradient_cosine(overrides: list[str], policy_state: dict | None, seed: int) -> dict[str, float]:
@@ -99,8 +100,7 @@ def run(cfg: DictConfig) -> dict:
     lines += ["", "| policy | cosine(simple grad, full grad) | |simple| | |full| |", "|---|---|---|---|"]
     for k, v in cos.items():
         lines.append(f"| {k} | {v['cosine']:.3f} | {v['norm_simple']:.3g} | {v['norm_full']:.3g} |")
-    (out / "table.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_table(out, "\n".join(lines))
     return result
 
 

@@ -14,7 +14,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from quadtorch.bench.common import as_list, paired_curves_figure, run_training, scale_overrides, write_json
+from quadtorch.bench.common import (as_list, paired_curves_figure, run_training, scale_overrides, write_json,
+                                    write_table)
 
 
 def run(cfg: DictConfig) -> dict:
@@ -43,8 +44,7 @@ def run(cfg: DictConfig) -> dict:
     p = result["pretraining"][0]
     lines += ["", f"Pretraining (seed {cfg.seeds[0]}): {p['pretrain_dataset']} pairs, MSE "
                   f"{p['pretrain_initial_loss']:.4f} -> {p['pretrain_final_loss']:.4f} in {p['pretrain_time_s']:.0f} s."]
-    (out / "table.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_table(out, "\n".join(lines))
     return result
 
 

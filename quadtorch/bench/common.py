@@ -83,3 +83,27 @@ def paired_curves_figure(runs: dict[str, list[dict]], colors: dict[str, str], ax
     fig.suptitle(title)
     fig.tight_layout()
     save_figure(fig, str(path))
+
+
+def write_table(out: str | Path, text: str) -> None:
+    """``out/table.md`` and the same text on stdout."""
+    Path(out, "table.md").write_text(text.rstrip("\n") + "\n")
+    print(text)
+
+
+def publish_figures(out: str | Path, figures: dict[str, tuple[str, Any]], texts: dict[str, str] | None = None,
+                    writer=None) -> None:
+    """Log ``figures`` (``tag -> (png name, figure)``) and ``texts`` (``tag -> text``) to TensorBoard
+    (``writer``, or one on ``out/tb``), then save every figure as ``out/<png name>``."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from quadtorch.evaluation.plots import save_figure
+
+    w = writer if writer is not None else SummaryWriter(str(Path(out, "tb")))
+    for tag, (_, fig) in figures.items():
+        w.add_figure(tag, fig, close=False)
+    for tag, text in (texts or {}).items():
+        w.add_text(tag, text)
+    w.close()
+    for png, fig in figures.values():
+        save_figure(fig, str(Path(out, png)))

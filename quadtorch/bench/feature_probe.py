@@ -18,7 +18,7 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from quadtorch.bench.common import as_list, write_json
+from quadtorch.bench.common import as_list, publish_figures, write_json, write_table
 from quadtorch.errors import ConfigError
 
 
@@ -28,7 +28,6 @@ def run(cfg: DictConfig) -> dict:
     from quadtorch.algorithms.distill import dagger
     from quadtorch.config import load_config, make_task
     from quadtorch.evaluation import Evaluator
-    from quadtorch.evaluation.plots import save_figure
     from quadtorch.training import build_policy
 
     out = Path(cfg.out)
@@ -73,7 +72,6 @@ def run(cfg: DictConfig) -> dict:
     lines += ["", f"Teacher (state observation): eval return {teacher_metrics['eval_return']:.2f}, "
                   f"success {100 * teacher_metrics['success_rate']:.0f}%, crash {100 * teacher_metrics['crash_rate']:.0f}%."]
     table = "\n".join(lines)
-    (out / "table.md").write_text(table + "\n")
 
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
@@ -84,11 +82,8 @@ def run(cfg: DictConfig) -> dict:
     ax.set_title("feature observation probe (DAgger)")
     ax.grid(alpha=0.3)
     ax.legend()
-    writer.add_figure("distill/eval_return", fig)
-    writer.add_text("distill/table", table)
-    writer.close()
-    save_figure(fig, str(out / "feature_probe.png"))
-    print(table)
+    publish_figures(out, {"distill/eval_return": ("feature_probe.png", fig)}, {"distill/table": table}, writer=writer)
+    write_table(out, table)
     return result
 
 

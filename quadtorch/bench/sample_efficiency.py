@@ -16,7 +16,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from quadtorch.bench.common import as_list, curve_xy, run_training, scale_overrides, write_json
+from quadtorch.bench.common import (as_list, curve_xy, publish_figures, run_training, scale_overrides, write_json,
+                                    write_table)
 from quadtorch.bench.targets import crossings, paper_table
 
 
@@ -39,7 +40,9 @@ def ratio_lines(results: dict, targets: list[float]) -> str:
 
 
 def run(cfg: DictConfig) -> dict:
-    from quadtorch.evaluation.plots import learning_curve_figure, save_figure
+    from matplotlib.ticker import NullFormatter
+
+    from quadtorch.evaluation.plots import learning_curve_figure
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -66,26 +69,20 @@ def run(cfg: DictConfig) -> dict:
                       + ", ".join(f"{s['wall_time_s']:.0f} s" for s in summaries[a]) for a in algos)
     if {"ppo", "bptt"} <= set(algos):
         final += "\n" + ratio_lines(results, targets)
-    (out / "table.md").write_text(f"{header}\n\n{table}\n\n{final}\n")
     write_json(out / "results.json", {"obs": obs, "scale": cfg.scale, "seeds": list(cfg.seeds),
                                       "targets": {a: {str(t): v for t, v in results[a].items()} for a in algos},
                                       "summaries": summaries})
+    figures = {}
     for x, label, name in (("env_steps", "env samples", "curves_samples.png"),
                            ("wall_time_s", "training wall time [s]", "curves_time.png")):
         fig = learning_curve_figure({a.upper(): [curve_xy(r["curve"], x) for r in runs[a]] for a in algos}, label,
                                     targets, title=f"{obs}: evaluation return")
         if x == "env_steps":
-            from matplotlib.ticker import NullFormatter
             fig.axes[0].set_xscale("log")
             fig.axes[0].xaxis.set_minor_formatter(NullFormatter())   # no crowded labels within a decade
-        from torch.utils.tensorboard import SummaryWriter
-        w = SummaryWriter(str(out / "tb"))
-        w.add_figure(f"sample_efficiency/{name[:-4]}", fig)
-        w.add_text("sample_efficiency/table", table)
-        w.close()
-        save_figure(fig, str(out / name))
-    print(table)
-    print(final)
+        figures[f"sample_efficiency/{name[:-4]}"] = (name, fig)
+    publish_figures(out, figures, {"sample_efficiency/table": table})
+    write_table(out, f"{header}\n\n{table}\n\n{final}")
     return results
 
 
