@@ -1,8 +1,9 @@
 # @package _global_
-# Simple-model against full-model gradients (python -m quadtorch.bench.ablation_gradient).
+# Surrogate-model against full-model gradients (python -m quadtorch.bench.ablation_gradient).
 scale: cpu
 device: cpu
 seeds: [0, 1]
+modes: [simple, lagged, full]   # gradient modes compared; "full" is the reference and must be listed
 extra: []
 out: results/ablation_gradient_${scale}
 scales:

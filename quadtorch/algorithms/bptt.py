@@ -57,8 +57,8 @@ class BPTT:
         self.task = task
         self.policy = policy
         a = cfg.algo
-        if a.grad not in ("simple", "full"):
-            raise ConfigError("algo.grad", f"BPTT needs simulator gradients: 'simple' or 'full', got {a.grad!r}")
+        if a.grad not in ("simple", "lagged", "full"):
+            raise ConfigError("algo.grad", f"BPTT needs simulator gradients: 'simple', 'lagged' or 'full', got {a.grad!r}")
         task.grad = a.grad
         self.grad_mode = a.grad
         # optional switch to full-model gradients from this iteration on (null: never)

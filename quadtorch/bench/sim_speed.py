@@ -7,6 +7,7 @@ Modes:
   * ``sim``: the simulator alone under a constant hover command (no policy, no graph);
   * ``rollout``: the paper's 512x512 MLP policy in the loop, no gradients;
   * ``simple``: BPTT with surrogate gradients: rollout + backward pass of the mean return;
+  * ``lagged``: the same with the lagged simple model (rate loop and rotor lag) backward;
   * ``full``: BPTT with autodiff through every 1 ms step of the full model.
 
 Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
@@ -34,8 +35,9 @@ from quadtorch.config import as_container, group_config, resolve_device
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask
 
-MODES = ("sim", "rollout", "simple", "full")
-GRAD = {"sim": "none", "rollout": "none", "simple": "simple", "full": "full"}
+MODES = ("sim", "rollout", "simple", "lagged", "full")
+GRAD = {"sim": "none", "rollout": "none", "simple": "simple", "lagged": "lagged", "full": "full"}
+BACKWARD_MODES = ("simple", "lagged", "full")
 
 
 def machine_description(device: torch.device) -> str:
@@ -120,7 +122,7 @@ def make_rollout(task: HoverTask, policy: MLPPolicy | None, mode: str, steps: in
             obs = out.obs
         if memory is not None:
             memory.mark()
-        if mode in ("simple", "full"):
+        if mode in BACKWARD_MODES:
             (-ret.mean()).backward()
             for p in params:
                 p.grad = None

@@ -8,12 +8,14 @@ from torch import Tensor
 
 from quadtorch.dynamics.delay import DelaySchedule
 from quadtorch.dynamics.full import QuadState, full_interval
+from quadtorch.dynamics.lagged import LagCoefficients
 from quadtorch.dynamics.params import QuadrotorParams
 from quadtorch.dynamics.surrogate import surrogate_step
 from quadtorch.errors import ConfigError
 
-GradMode = Literal["simple", "full", "none"]
-GRAD_MODES = ("simple", "full", "none")
+GradMode = Literal["simple", "lagged", "full", "none"]
+GRAD_MODES = ("simple", "lagged", "full", "none")
+SURROGATE_MODES = ("simple", "lagged")
 
 
 def check_grad_mode(grad: str, key: str = "grad") -> str:
@@ -26,6 +28,8 @@ class QuadrotorDynamics:
     """One policy step of the full model with a command delay and a gradient mode.
 
     * ``simple``: full model forward, simple-model Jacobians backward (:class:`SurrogateStep`);
+    * ``lagged``: full model forward, Jacobians of the simple model with the rate loop and
+      rotor lag (:mod:`quadtorch.dynamics.lagged`) backward;
     * ``full``: autograd through every 1 ms integration step;
     * ``none``: no graph at all.
     """
@@ -34,12 +38,14 @@ class QuadrotorDynamics:
         self.params = params
         self.schedule = schedule
         self.grad = check_grad_mode(grad)
+        self.lags = tuple(LagCoefficients.from_params(params, h) for h in schedule.durations)
 
     def step(self, state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor) -> QuadState:
         """``commands``: ``[N, K, 4]``, the delayed command of each sub-interval of the schedule."""
         P, sched = self.params, self.schedule
-        if self.grad == "simple":
-            return surrogate_step(state, commands, thrust_scale, drag_scale, P, sched.substeps, sched.sim_dt)
+        if self.grad in SURROGATE_MODES:
+            lags = self.lags if self.grad == "lagged" else None
+            return surrogate_step(state, commands, thrust_scale, drag_scale, P, sched.substeps, sched.sim_dt, lags)
         if self.grad == "none":
             with torch.no_grad():
                 return self._full(state.detach(), commands.detach(), thrust_scale, drag_scale)

@@ -59,6 +59,7 @@ class QuadrotorParams:
     motor_speed_max: float
     motor_time_constant: float
     rotor_inertia: float
+    kappa: float             # yaw (drag) torque per unit rotor thrust, m
     drag_coefficient: Tensor  # [3] 0.5 rho C_d A_f per body axis
 
     @property
@@ -139,5 +140,6 @@ class QuadrotorParams:
             motor_speed_max=w_max,
             motor_time_constant=tau_m,
             rotor_inertia=j_rotor,
+            kappa=kappa,
             drag_coefficient=0.5 * rho * torch.tensor(cd, **t) * torch.tensor(area, **t),
         )

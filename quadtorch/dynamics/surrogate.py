@@ -1,11 +1,20 @@
-"""Surrogate gradients: full model forward, simple-model Jacobians backward.
+"""Surrogate gradients: full model forward, a cheap model's Jacobians backward.
 
 ``SurrogateStep`` advances the full model over one control interval (one or more
 sub-intervals, each under its own delayed command) without building an autograd graph. Its
-backward applies, sub-interval by sub-interval in reverse, the simple model's vector-Jacobian
-product at the saved (state, input) of that sub-interval (paper, "Fast Surrogate Gradients").
-Saved memory per control step is one attitude and one command per sub-interval: it does not
-grow with the number of 1 ms integration steps.
+backward applies, sub-interval by sub-interval in reverse, the vector-Jacobian product of a
+cheap model at the saved state and input of that sub-interval (paper, "Fast Surrogate
+Gradients"):
+
+* ``lags is None``: the simple model of the paper (:mod:`quadtorch.dynamics.simple`, state
+  ``p, R, v``). Rotor speeds carry no gradient and the body rate the reward penalises takes
+  its gradient as if ``omega_next = omega_cmd`` of the last sub-interval.
+* ``lags`` given (one :class:`LagCoefficients` per sub-interval): the lagged simple model
+  (:mod:`quadtorch.dynamics.lagged`), which also carries the body rate and, through the
+  rotor speeds, the thrust and angular acceleration.
+
+Saved memory per control step is a few vectors per sub-interval: it does not grow with the
+number of 1 ms integration steps.
 """
 from __future__ import annotations
 
@@ -13,6 +22,8 @@ import torch
 from torch import Tensor
 
 from quadtorch.dynamics.full import QuadState, full_interval
+from quadtorch.dynamics.lagged import (LagCoefficients, lagged_step_vjp, thrust_and_alpha, thrust_and_alpha_vjp,
+                                       thrust_and_alpha_vjp_inverse)
 from quadtorch.dynamics.params import QuadrotorParams
 from quadtorch.dynamics.simple import simple_step_vjp
 
@@ -22,39 +33,69 @@ class SurrogateStep(torch.autograd.Function):
 
     ``commands`` is ``[N, K, 4]``, one command per sub-interval; ``substeps[k]`` integration
     steps of length ``sim_dt`` run under ``commands[:, k]``. Gradients reach ``p, R, v`` and
-    ``commands``; rotor speeds and acceleration carry none; the returned body rate takes the
-    gradient of ``omega_next = commands[:, -1, 1:]``.
+    ``commands`` (and, with ``lags``, ``omega`` and ``motor``); the acceleration carries none.
     """
 
     @staticmethod
     def forward(ctx, p: Tensor, R: Tensor, v: Tensor, omega: Tensor, commands: Tensor, motor: Tensor,
                 acc: Tensor, thrust_scale: Tensor, drag_scale: Tensor, params: QuadrotorParams,
-                substeps: tuple[int, ...], sim_dt: float):
+                substeps: tuple[int, ...], sim_dt: float, lags: tuple[LagCoefficients, ...] | None = None):
         state = QuadState(p, R, v, omega, motor, acc)
-        starts = []
+        saved = []
         for k, n in enumerate(substeps):
-            starts.append(state.R)
+            saved.append(state.R)
+            if lags is not None:
+                saved.append(state.omega)
+                saved.append(state.motor)
             state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, params, sim_dt)
-        ctx.save_for_backward(torch.stack(starts, dim=1), commands)
+        if lags is not None:
+            saved.append(state.motor)
+        ctx.save_for_backward(commands, thrust_scale, *saved)
         ctx.durations = tuple(n * sim_dt for n in substeps)
-        ctx.mark_non_differentiable(state.motor, state.acc)
+        ctx.params = params
+        ctx.lags = lags
+        ctx.mark_non_differentiable(state.acc)
+        if lags is None:
+            ctx.mark_non_differentiable(state.motor)
         return state.p, state.R, state.v, state.omega, state.motor, state.acc
 
     @staticmethod
-    def backward(ctx, g_p, g_R, g_v, g_omega, _g_motor, _g_acc):
-        R_starts, commands = ctx.saved_tensors
-        grads = [None] * len(ctx.durations)
-        for k in range(len(ctx.durations) - 1, -1, -1):
-            g_p, g_R, g_v, g_u = simple_step_vjp(R_starts[:, k], commands[:, k], ctx.durations[k], g_p, g_R, g_v)
-            grads[k] = g_u
-        last = grads[-1]
-        grads[-1] = torch.cat((last[..., :1], last[..., 1:] + g_omega), dim=-1)
-        return g_p, g_R, g_v, None, torch.stack(grads, dim=1), None, None, None, None, None, None, None
+    def backward(ctx, g_p, g_R, g_v, g_omega, g_motor, _g_acc):
+        commands, s, *saved = ctx.saved_tensors
+        K = len(ctx.durations)
+        grads = [None] * K
+        if ctx.lags is None:
+            for k in range(K - 1, -1, -1):
+                g_p, g_R, g_v, g_u = simple_step_vjp(saved[k], commands[:, k], ctx.durations[k], g_p, g_R, g_v)
+                grads[k] = g_u
+            last = grads[-1]
+            grads[-1] = torch.cat((last[..., :1], last[..., 1:] + g_omega), dim=-1)
+            g_omega_in = g_motor_in = None
+        else:
+            P = ctx.params
+            if g_motor is None:
+                g_c = torch.zeros_like(g_p[..., :1])
+                g_alpha = torch.zeros_like(g_p)
+            else:
+                g_c, g_alpha = thrust_and_alpha_vjp_inverse(saved[-1], s, P, g_motor)
+            if g_omega is None:
+                g_omega = torch.zeros_like(g_p)
+            for k in range(K - 1, -1, -1):
+                R, omega, motor = saved[3 * k: 3 * k + 3]
+                c, alpha = thrust_and_alpha(motor, s, P)
+                g_p, g_R, g_v, g_omega, g_alpha, g_c, g_u = lagged_step_vjp(
+                    R, omega, alpha, c, commands[:, k], s, ctx.lags[k], g_p, g_R, g_v, g_omega, g_alpha, g_c)
+                grads[k] = g_u
+            g_omega_in = g_omega
+            g_motor_in = thrust_and_alpha_vjp(saved[2], s, P, g_c, g_alpha)
+        return (g_p, g_R, g_v, g_omega_in, torch.stack(grads, dim=1), g_motor_in,
+                None, None, None, None, None, None, None)
 
 
 def surrogate_step(state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
-                   params: QuadrotorParams, substeps: tuple[int, ...], sim_dt: float) -> QuadState:
+                   params: QuadrotorParams, substeps: tuple[int, ...], sim_dt: float,
+                   lags: tuple[LagCoefficients, ...] | None = None) -> QuadState:
     """Functional wrapper of :class:`SurrogateStep` on a :class:`QuadState`."""
     out = SurrogateStep.apply(state.p, state.R, state.v, state.omega, commands, state.motor, state.acc,
-                              thrust_scale, drag_scale, params, tuple(substeps), float(sim_dt))
+                              thrust_scale, drag_scale, params, tuple(substeps), float(sim_dt), lags)
     return QuadState(*out)
