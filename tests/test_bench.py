@@ -104,11 +104,24 @@ def test_ablation_pretraining_end_to_end(tmp_path):
 def test_ablation_gradient_end_to_end(tmp_path):
     _run_module("quadtorch.bench.ablation_gradient", tmp_path, *TINY)
     res = json.loads((tmp_path / "results.json").read_text())
-    assert set(res["final_eval_return"]) == {"simple", "full"}
-    for k in ("init", "trained_simple", "trained_full"):
-        assert -1.0 <= res["gradient_cosine"][k]["cosine"] <= 1.0
-    assert res["benchmark"]["simple"]["steps_per_s"] > 0
+    modes = {"simple", "lagged", "full"}
+    assert set(res["final_eval_return"]) == modes and set(res["speedup_per_iteration"]) == {"simple", "lagged"}
+    assert set(res["gradient_cosine"]) == {"init", "trained_simple", "trained_lagged", "trained_full"}
+    for per_policy in res["gradient_cosine"].values():
+        assert set(per_policy) == {"simple", "lagged"}
+        assert all(-1.0 <= v["cosine"] <= 1.0 for v in per_policy.values())
+    # the initial policy is the same in every mode: the same forward pass, the same return
+    init = res["gradient_cosine"]["init"]
+    assert init["simple"]["return"] == init["lagged"]["return"]
+    assert all(res["benchmark"][m]["steps_per_s"] > 0 for m in modes)
     assert (tmp_path / "ablation_gradient.png").stat().st_size > 0
+    assert "lagged" in (tmp_path / "table.md").read_text()
+
+
+def test_ablation_gradient_rejects_modes_without_full(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "quadtorch.bench.ablation_gradient", f"out={tmp_path}",
+                        "modes=[simple,lagged]"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode != 0 and "modes" in r.stderr
 
 
 def test_local_parallel_launcher_runs_two_jobs(tmp_path):

@@ -150,6 +150,7 @@ def test_lagged_surrogate_forward_is_full_and_backward_is_lagged_model(params64)
         st = surrogate_step(st, c_sur[:, t], ts, ds, P, sched.substeps, sched.sim_dt, lags)
     for name, a, b in zip(QuadState._fields, st, starts[-1]):
         assert torch.equal(a, b), name
+    assert st.motor.requires_grad and st.omega.requires_grad and not st.acc.requires_grad
     gen = torch.Generator().manual_seed(7)
     cot = [torch.randn(x.shape, generator=gen, dtype=F64) for x in (st.p, st.R, st.v, st.omega, st.motor)]
 

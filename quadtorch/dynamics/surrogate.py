@@ -54,9 +54,10 @@ class SurrogateStep(torch.autograd.Function):
         ctx.durations = tuple(n * sim_dt for n in substeps)
         ctx.params = params
         ctx.lags = lags
-        ctx.mark_non_differentiable(state.acc)
         if lags is None:
-            ctx.mark_non_differentiable(state.motor)
+            ctx.mark_non_differentiable(state.motor, state.acc)
+        else:
+            ctx.mark_non_differentiable(state.acc)
         return state.p, state.R, state.v, state.omega, state.motor, state.acc
 
     @staticmethod

@@ -406,9 +406,12 @@ class HoverTask:
     def clip_action(self, action: Tensor) -> Tensor:
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
 
-    def step_core(self, state: TaskState, action: Tensor, fresh: TaskState | None
+    def step_core(self, state: TaskState, action: Tensor, noise: tuple[Tensor, Tensor] | None
                   ) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
-        """Pure step: ``(state, action, reset states or None) -> (state', obs', reward, terminated, truncated, quad')``."""
+        """Pure step: ``(state, action, reset noise or None) -> (state', obs', reward, terminated, truncated, quad')``.
+
+        ``noise`` is the ``(uniform, normal)`` draw of :meth:`_draw_noise`: the environments that end
+        restart from the initial states it maps to (in the same compiled graph as the step)."""
         u = self.clip_action(action)
         u_prev = state.u_hist[:, 0]
         hist = torch.cat((u.unsqueeze(1), state.u_hist[:, :-1]), dim=1)          # hist[:, j] = u_{t-j}
@@ -435,7 +438,8 @@ class HoverTask:
         else:
             features = state.features
         nxt = TaskState(quad, hist, features, t_next, state.thrust_scale, state.drag_scale)
-        if fresh is not None:
+        if noise is not None:
+            fresh = self._reset_from_noise(noise[0], noise[1], self.init_distributions[self.init])
             done = terminated | truncated
             nxt = merge_states(done, fresh, nxt)
         return nxt, self.observe(nxt), reward, terminated, truncated, quad
@@ -456,8 +460,8 @@ class HoverTask:
             raise NonFiniteError(f"action: NaN or Inf in environments {bad[:10]}")
         if self.grad == "none":
             action = action.detach()          # grad="none": no graph at all, not even through the action terms
-        fresh = self.sample_initial() if auto_reset else None
-        nxt, obs, reward, terminated, truncated, quad = self._step_fn(self.state, action, fresh)
+        noise = self._draw_noise(self.num_envs) if auto_reset else None
+        nxt, obs, reward, terminated, truncated, quad = self._step_fn(self.state, action, noise)
         self.state = nxt
         return StepOutput(obs, reward, terminated, truncated, quad)
 
