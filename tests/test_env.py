@@ -103,8 +103,8 @@ def _grad_of_rewards(grad: str, n_steps: int = 4, obs: str = "state", with_obs: 
     return a0, torch.cat(late, dim=-1).sum()
 
 
-@pytest.mark.parametrize("grad,obs", [("simple", "state"), ("full", "state"), ("simple", "features"),
-                                      ("full", "features")])
+@pytest.mark.parametrize("grad,obs", [("simple", "state"), ("lagged", "state"), ("full", "state"),
+                                      ("simple", "features"), ("full", "features")])
 def test_gradient_through_env_step(grad, obs):
     a0, loss = _grad_of_rewards(grad, obs=obs, n_steps=4 if obs == "state" else 5, with_obs=True)
     assert loss.requires_grad

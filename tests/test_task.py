@@ -66,7 +66,7 @@ def _set_state(task: HoverTask, p, R=None, v=None, omega=None):
     task.reset(state=task.state_from(p, R, v, omega))
 
 
-@pytest.mark.parametrize("grad", ["simple", "full"])
+@pytest.mark.parametrize("grad", ["simple", "lagged", "full"])
 def test_step_reward_is_dt_times_rate(grad):
     task = make_task(3, grad=grad, delay=0.03, dtype=F64)
     _set_state(task, [[0.2, -0.1, 1.1], [1.0, 1.0, 2.0], [-2.0, 0.5, 0.6]],
@@ -243,7 +243,7 @@ def test_seed_method_reproduces_initial_states():
     assert torch.equal(s1.quad.p, s2.quad.p) and torch.equal(s1.drag_scale, s2.drag_scale)
 
 
-@pytest.mark.parametrize("grad", ["simple", "full"])
+@pytest.mark.parametrize("grad", ["simple", "lagged", "full"])
 def test_partial_reset_keeps_autograd_history(grad):
     task = make_task(3, grad=grad, delay=0.0, dtype=F64)
     _set_state(task, [[0.0, 0.0, 1.0], [0.5, 0.5, 1.2], [-0.5, 0.2, 0.8]])

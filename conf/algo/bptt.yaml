@@ -1,6 +1,7 @@
 # Back-propagation through time in the differentiable simulator (paper, "Policy Optimization").
 name: bptt
-grad: simple            # simple: surrogate gradients | full: autodiff through the 1 kHz model
+grad: simple            # simple: surrogate gradients of the paper's simple model | lagged: surrogate gradients of
+                        # the simple model with rate loop and rotor lag | full: autodiff through the 1 kHz model
 grad_full_from: null    # switch to full-model gradients from this iteration on (null: never)
 lr: 1.0e-2              # Adam learning rate (obs-specific value in algo_obs/)
 lr_schedule: cosine     # cosine | constant

@@ -22,7 +22,7 @@ class QuadrotorHoverEnv(EnvBase):
     ``dt r_t``, its sum over an episode is the return), ``"terminated"`` (crash), ``"truncated"``
     (episode length), ``"done"`` and the physical state ``"p"``, ``"R"``, ``"v"``, ``"omega"``.
 
-    With ``grad="simple"`` or ``"full"`` the reward and the next observation keep their autograd
+    With ``grad="simple"``, ``"lagged"`` or ``"full"`` the reward and the next observation keep their autograd
     history: gradients flow from rewards through :meth:`step` back to the actions, so a BPTT loop
     can be written against this env. ``env.reset(td)`` with ``"p"``/``"R"`` (and optionally
     ``"v"``/``"omega"``) starts the environments from those states; a ``"_reset"`` mask resets only

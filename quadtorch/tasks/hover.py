@@ -89,8 +89,9 @@ class HoverTask:
         camera_cfg: the ``camera`` config (needed for ``obs="features"``).
         num_envs: number of environments ``N``.
         obs: ``"state"`` (27 values) or ``"features"`` (82 values).
-        grad: ``"simple"`` (surrogate gradients), ``"full"`` (autodiff through the 1 kHz model) or
-            ``"none"``.
+        grad: ``"simple"`` (surrogate gradients of the simple model), ``"lagged"`` (surrogate
+            gradients of the simple model with rate loop and rotor lag), ``"full"`` (autodiff
+            through the 1 kHz model) or ``"none"``.
         delay: command delay in seconds; ``None`` takes ``task_cfg.delay``.
         randomize: per-episode domain randomisation; ``None`` takes ``task_cfg.randomize``.
         compile: wrap the step in ``torch.compile``.
