@@ -6,9 +6,11 @@ policy:
   out_init_scale: 0.01
 algo:
   lr: 1.0e-2
-  # surrogate gradients first (fast), then full-model gradients: on this simulator the surrogate
-  # alone reaches about -6 and falls back to about -7.5, the switch reaches about -4.7
-  # (docs/results.md, gradient ablation). null: surrogate gradients throughout.
-  grad_full_from: 30
+  # surrogate gradients of the lagged simple model (rate loop and rotor lag): they reach the
+  # full-model gradients' final return (-4.65) at the surrogate's cost, while the paper's simple
+  # model falls back to about -7 (docs/results.md, gradient ablation). The paper's setting is
+  # algo.grad=simple; algo.grad_full_from=N switches to full-model gradients from iteration N.
+  grad: lagged
+  grad_full_from: null
 pretrain:
   enabled: false
