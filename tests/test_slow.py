@@ -1,0 +1,37 @@
+"""Long training checks (opt-in: ``python -m pytest -m slow``; about 10 minutes on 2 CPU cores).
+
+They train with the shipped configs and check the results that docs/results.md reports. Only
+returns and success rates are asserted (the evaluation set is fixed and training is
+deterministic on one machine), never wall times.
+"""
+from __future__ import annotations
+
+import pytest
+
+from quadtorch.config import load_config
+from quadtorch.training import Run
+
+pytestmark = pytest.mark.slow
+
+
+def _train(tmp_path, name: str, *overrides: str) -> dict:
+    cfg = load_config(["progress=false", *overrides])
+    return Run(cfg, tmp_path / name).train()
+
+
+def test_default_state_training_meets_the_issue_bar(tmp_path):
+    """``python train.py``: final return at least -5.5 and at least 95% success on 10 s."""
+    s = _train(tmp_path, "default")
+    assert s["final_eval_return"] > -5.5, s
+    assert s["success_rate_10s"] >= 0.95, s
+
+
+def test_lagged_surrogate_matches_full_model_gradients(tmp_path):
+    """Gradient ablation, one seed, 150 iterations, 100 environments: the lagged surrogate ends
+    within 0.1 of the full-model gradient's return (docs/results.md: -4.65 against -4.65)."""
+    common = ("obs=state", "algo=bptt", "algo.grad_full_from=null", "num_envs=100", "iterations=150",
+              "eval.every=50", "checkpoint_every=1000")
+    lagged = _train(tmp_path, "lagged", *common, "algo.grad=lagged")
+    full = _train(tmp_path, "full", *common, "algo.grad=full")
+    assert lagged["final_eval_return"] > full["final_eval_return"] - 0.1, (lagged, full)
+    assert lagged["final_eval_return"] > -5.0, lagged
