@@ -42,6 +42,12 @@ def rate_controller(omega: Tensor, c_cmd: Tensor, omega_cmd: Tensor, P: Quadroto
     return torch.clamp(w_cmd, P.motor_speed_min, P.motor_speed_max)
 
 
+def rotor_wrench(motor: Tensor, thrust_scale: Tensor, P: QuadrotorParams) -> Tensor:
+    """``[f_T, tau_x, tau_y, tau_z]`` ``[N, 4]`` of the rotor thrusts at speeds ``motor`` (randomised thrust coefficient)."""
+    f = P.thrust_coefficient * thrust_scale * motor * motor                # [N, 4]
+    return (f.unsqueeze(-2) * P.allocation).sum(-1)                        # A f
+
+
 def full_substep(state: QuadState, command: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
                  P: QuadrotorParams, dt: float) -> QuadState:
     """Advance the full model by one integration step ``dt`` under ``command = [c, wx, wy, wz]``."""
@@ -51,8 +57,7 @@ def full_substep(state: QuadState, command: Tensor, thrust_scale: Tensor, drag_s
     # 1. low-level controller
     w_cmd = rate_controller(omega, c_cmd, omega_cmd, P)
     # 2. rotor thrusts from the current rotor speeds (randomised thrust coefficient)
-    f = P.thrust_coefficient * thrust_scale * w * w                        # [N, 4]
-    wrench = (f.unsqueeze(-2) * P.allocation).sum(-1)                      # A f
+    wrench = rotor_wrench(w, thrust_scale, P)
     f_T = wrench[..., :1]
     tau = wrench[..., 1:]
     # 3. body-frame drag (randomised per axis)

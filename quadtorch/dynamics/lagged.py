@@ -27,11 +27,13 @@ torques, drag, the thrust scale in the rate loop and the rotor limits are left o
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from quadtorch.dynamics.full import rotor_wrench
 from quadtorch.dynamics.params import QuadrotorParams
 from quadtorch.dynamics.simple import simple_step, simple_step_vjp
 
@@ -82,7 +84,7 @@ class LagCoefficients:
         def col(i: int, j: int, scale: float = 1.0) -> Tensor:
             return (E[:, i, j] * scale).to(dev, dt)
 
-        e = torch.exp(torch.tensor(-h / tau, dtype=torch.float64)).item()
+        e = math.exp(-h / tau)
         return cls(h=h, w_w=col(0, 0), w_a=col(0, 1), w_u=col(0, 2), a_w=col(1, 0), a_a=col(1, 1), a_u=col(1, 2),
                    m_w=col(3, 0, 1 / h), m_a=col(3, 1, 1 / h), m_u=col(3, 2, 1 / h),
                    e=e, e_m=tau * (1.0 - e) / h)
@@ -90,8 +92,7 @@ class LagCoefficients:
 
 def thrust_and_alpha(motor: Tensor, thrust_scale: Tensor, P: QuadrotorParams) -> tuple[Tensor, Tensor]:
     """Mass-normalised collective thrust ``[N, 1]`` and angular acceleration ``[N, 3]`` of the rotors."""
-    f = P.thrust_coefficient * thrust_scale * motor * motor
-    wrench = (f.unsqueeze(-2) * P.allocation).sum(-1)
+    wrench = rotor_wrench(motor, thrust_scale, P)
     return wrench[..., :1] / P.mass, wrench[..., 1:] * P.inertia_inv
 
 
