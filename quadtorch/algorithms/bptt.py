@@ -8,6 +8,7 @@ import torch
 from omegaconf import DictConfig
 from torch import Tensor
 
+from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask
@@ -57,8 +58,8 @@ class BPTT:
         self.task = task
         self.policy = policy
         a = cfg.algo
-        if a.grad not in ("simple", "lagged", "full"):
-            raise ConfigError("algo.grad", f"BPTT needs simulator gradients: 'simple', 'lagged' or 'full', got {a.grad!r}")
+        if a.grad not in DIFFERENTIABLE_MODES:
+            raise ConfigError("algo.grad", f"BPTT needs simulator gradients: one of {DIFFERENTIABLE_MODES}, got {a.grad!r}")
         task.grad = a.grad
         self.grad_mode = a.grad
         # optional switch to full-model gradients from this iteration on (null: never)

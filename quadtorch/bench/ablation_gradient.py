@@ -25,10 +25,8 @@ from omegaconf import DictConfig
 
 from quadtorch.bench.common import (as_list, paired_curves_figure, run_training, scale_overrides, write_json,
                                     write_table)
-from quadtorch.dynamics.model import SURROGATE_MODES
+from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
-
-GRADIENT_MODES = (*SURROGATE_MODES, "full")
 
 
 def gradient_cosine(overrides: list[str], policy_state: dict | None, seed: int, modes: Sequence[str]
@@ -71,9 +69,9 @@ def run(cfg: DictConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     modes = [str(m) for m in cfg.modes]
-    bad = [m for m in modes if m not in GRADIENT_MODES]
+    bad = [m for m in modes if m not in DIFFERENTIABLE_MODES]
     if bad or "full" not in modes or len(modes) < 2:
-        raise ConfigError("modes", f"must list 'full' and at least one of {GRADIENT_MODES[:-1]}, got {modes}")
+        raise ConfigError("modes", f"must list 'full' and at least one surrogate mode of {DIFFERENTIABLE_MODES}, got {modes}")
     base = [f"device={cfg.device}", "progress=false"] + scale_overrides(cfg, "common") + as_list(cfg.extra)
     runs: dict[str, list[dict]] = {m: [] for m in modes}
     for seed in cfg.seeds:
@@ -93,7 +91,7 @@ def run(cfg: DictConfig) -> dict:
         ckpt = torch.load(Path(runs[mode][0]["out"]) / "checkpoint.pt", map_location="cpu", weights_only=False)
         cos[f"trained_{mode}"] = gradient_cosine(base, ckpt["algorithm"]["policy"], seed0, modes)
 
-    colors = dict(zip(GRADIENT_MODES, ("tab:blue", "tab:green", "tab:orange")))
+    colors = dict(zip(DIFFERENTIABLE_MODES, ("tab:blue", "tab:green", "tab:orange")))
     paired_curves_figure({f"{m} gradients": runs[m] for m in modes}, {f"{m} gradients": colors[m] for m in modes},
                          (("iteration", "iteration"), ("wall_time_s", "training wall time [s]")),
                          "BPTT: surrogate-model vs full-model gradients", out / "ablation_gradient.png", floor=-20)

@@ -32,12 +32,12 @@ import time
 import torch
 
 from quadtorch.config import as_container, group_config, resolve_device
+from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask
 
-MODES = ("sim", "rollout", "simple", "lagged", "full")
-GRAD = {"sim": "none", "rollout": "none", "simple": "simple", "lagged": "lagged", "full": "full"}
-BACKWARD_MODES = ("simple", "lagged", "full")
+MODES = ("sim", "rollout", *DIFFERENTIABLE_MODES)
+GRAD = {"sim": "none", "rollout": "none", **{m: m for m in DIFFERENTIABLE_MODES}}
 
 
 def machine_description(device: torch.device) -> str:
@@ -122,7 +122,7 @@ def make_rollout(task: HoverTask, policy: MLPPolicy | None, mode: str, steps: in
             obs = out.obs
         if memory is not None:
             memory.mark()
-        if mode in BACKWARD_MODES:
+        if mode in DIFFERENTIABLE_MODES:
             (-ret.mean()).backward()
             for p in params:
                 p.grad = None

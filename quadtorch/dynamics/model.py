@@ -16,6 +16,7 @@ from quadtorch.errors import ConfigError
 GradMode = Literal["simple", "lagged", "full", "none"]
 GRAD_MODES = ("simple", "lagged", "full", "none")
 SURROGATE_MODES = ("simple", "lagged")
+DIFFERENTIABLE_MODES = (*SURROGATE_MODES, "full")   # the modes that give simulator gradients
 
 
 def check_grad_mode(grad: str, key: str = "grad") -> str:
