@@ -74,13 +74,8 @@ class SurrogateStep(torch.autograd.Function):
             g_omega_in = g_motor_in = None
         else:
             P = ctx.params
-            if g_motor is None:
-                g_c = torch.zeros_like(g_p[..., :1])
-                g_alpha = torch.zeros_like(g_p)
-            else:
-                g_c, g_alpha = thrust_and_alpha_vjp_inverse(saved[-1], s, P, g_motor)
-            if g_omega is None:
-                g_omega = torch.zeros_like(g_p)
+            # (autograd hands unused outputs zero gradients: ctx.materialize_grads is on)
+            g_c, g_alpha = thrust_and_alpha_vjp_inverse(saved[-1], s, P, g_motor)
             for k in range(K - 1, -1, -1):
                 R, omega, motor = saved[3 * k: 3 * k + 3]
                 c, alpha = thrust_and_alpha(motor, s, P)
