@@ -79,6 +79,17 @@ def hover_state(n: int, P: QuadrotorParams, dtype=torch.float64, z: float = 1.0)
                      torch.full((n, 4), P.hover_motor_speed, **t), torch.zeros(n, 3, **t))
 
 
+def random_full_state(n: int, P: QuadrotorParams, seed: int) -> QuadState:
+    """A random full state near 1 m height: tilted attitudes, rotor speeds within 10% of hover."""
+    gen = torch.Generator().manual_seed(seed)
+    p = torch.randn(n, 3, generator=gen, dtype=torch.float64) + torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    R = random_rotations(n, gen, scale=0.5)
+    v = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    w = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    motor = P.hover_motor_speed * (1.0 + 0.1 * torch.randn(n, 4, generator=gen, dtype=torch.float64))
+    return QuadState(p, R, v, w, motor, torch.zeros(n, 3, dtype=torch.float64))
+
+
 # ---------------------------------------------------------------------------------- math refs
 def skew_ref(w: torch.Tensor) -> torch.Tensor:
     x, y, z = (float(a) for a in w)

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from conftest import exp_ref, hover_state, load_group, make_task, random_rotations, skew_ref
+from conftest import exp_ref, hover_state, load_group, make_task, random_full_state, random_rotations, skew_ref
 from quadtorch.dynamics import (QuadrotorDynamics, QuadrotorParams, QuadState, SimpleStep, SurrogateStep,
                                 delay_schedule, full_interval, full_substep, simple_step, surrogate_step)
 from quadtorch.errors import ConfigError
@@ -153,14 +153,6 @@ def test_simple_step_hand_vjp_equals_autograd():
 
 
 # ------------------------------------------------------------------------------- surrogate
-def _random_full_state(n: int, P: QuadrotorParams, seed: int) -> QuadState:
-    gen = torch.Generator().manual_seed(seed)
-    p = torch.randn(n, 3, generator=gen, dtype=F64) + torch.tensor([0.0, 0.0, 1.0], dtype=F64)
-    R = random_rotations(n, gen, scale=0.5)
-    v = torch.randn(n, 3, generator=gen, dtype=F64)
-    w = torch.randn(n, 3, generator=gen, dtype=F64)
-    motor = P.hover_motor_speed * (1.0 + 0.1 * torch.randn(n, 4, generator=gen, dtype=F64))
-    return QuadState(p, R, v, w, motor, torch.zeros(n, 3, dtype=F64))
 
 
 def test_surrogate_forward_equals_full_and_backward_equals_simple_model(params64):
@@ -168,7 +160,7 @@ def test_surrogate_forward_equals_full_and_backward_equals_simple_model(params64
     sched = delay_schedule(0.03, 0.02, 0.001)
     assert sched.lags == (2, 1) and sched.substeps == (10, 10)
     n = 3
-    s0 = _random_full_state(n, P, 11)
+    s0 = random_full_state(n, P, 11)
     gen = torch.Generator().manual_seed(12)
     cmds = torch.cat((9.81 + 2.0 * torch.randn(n, 2, 1, generator=gen, dtype=F64),
                       torch.randn(n, 2, 3, generator=gen, dtype=F64)), dim=-1)
@@ -219,7 +211,7 @@ def test_surrogate_forward_equals_full_and_backward_equals_simple_model(params64
 def test_surrogate_omega_gradient_goes_to_last_command(params64):
     P = params64
     sched = delay_schedule(0.03, 0.02, 0.001)
-    s0 = _random_full_state(2, P, 21)
+    s0 = random_full_state(2, P, 21)
     cmds = torch.tensor([[[9.81, 0.1, 0.2, 0.3], [10.0, -0.5, 0.4, 1.0]]] * 2, dtype=F64, requires_grad=True)
     one = torch.ones(2, 1, dtype=F64)
     out = SurrogateStep.apply(s0.p, s0.R, s0.v, s0.omega, cmds, s0.motor, s0.acc, one, torch.ones(2, 3, dtype=F64),

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from conftest import hover_state, random_rotations
+from conftest import hover_state, random_full_state, random_rotations
 from quadtorch.dynamics import QuadState, delay_schedule, full_interval, surrogate_step
 from quadtorch.dynamics.lagged import (LagCoefficients, LaggedStep, lagged_step, thrust_and_alpha, thrust_and_alpha_vjp,
                                        thrust_and_alpha_vjp_inverse)
@@ -115,14 +115,6 @@ def test_thrust_and_alpha_vjp_inverse_is_the_inverse_map(params64):
     assert torch.allclose(g, g_motor, rtol=1e-10, atol=1e-12)
 
 
-def _random_state(n, P, seed):
-    gen = torch.Generator().manual_seed(seed)
-    return QuadState(torch.randn(n, 3, generator=gen, dtype=F64), random_rotations(n, gen, scale=0.5),
-                     torch.randn(n, 3, generator=gen, dtype=F64), torch.randn(n, 3, generator=gen, dtype=F64),
-                     P.hover_motor_speed * (1 + 0.1 * torch.randn(n, 4, generator=gen, dtype=F64)),
-                     torch.zeros(n, 3, dtype=F64))
-
-
 def test_lagged_surrogate_forward_is_full_and_backward_is_lagged_model(params64):
     """Two control steps (with the 30 ms delay split): the forward pass equals the full model bit
     for bit; the gradients w.r.t. the initial (p, R, v, omega, rotor speeds) and all commands equal
@@ -131,7 +123,7 @@ def test_lagged_surrogate_forward_is_full_and_backward_is_lagged_model(params64)
     sched = delay_schedule(0.03, 0.02, 0.001)
     lags = tuple(LagCoefficients.from_params(P, h) for h in sched.durations)
     n = 3
-    s0 = _random_state(n, P, 5)
+    s0 = random_full_state(n, P, 5)
     gen = torch.Generator().manual_seed(6)
     cmds = torch.cat((9.81 + torch.randn(n, 2, 2, 1, generator=gen, dtype=F64),
                       torch.randn(n, 2, 2, 3, generator=gen, dtype=F64)), dim=-1)    # [N, step, sub, 4]
