@@ -172,3 +172,27 @@ def test_feature_probe_end_to_end(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "quadtorch.bench.feature_probe", f"out={tmp_path / 'bad'}",
                           f"teacher={tmp_path / 'missing.pt'}"], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert bad.returncode != 0 and "teacher" in bad.stderr
+
+
+def test_iteration_cost_end_to_end(tmp_path):
+    """Round-robin iteration timing, tiny scale: every mode and policy width measured, JSON and table."""
+    from quadtorch.bench.iteration_cost import hidden_label, parse_hidden
+
+    assert parse_hidden("512,512") == [512, 512] and parse_hidden("linear") == [] and hidden_label([]) == "linear"
+    out = tmp_path / "cost.json"
+    r = subprocess.run([sys.executable, "-m", "quadtorch.bench.iteration_cost", "--iterations", "2",
+                        "--warmup-iterations", "0", "--hidden", "8,8", "--hidden", "linear", "--json", str(out), "--",
+                        "compile=false", "num_envs=4", "task.episode_steps=3", "task.sim_dt=0.005", "threads=2"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["envs"] == 4 and set(res["results"]) == {"8x8", "linear"}
+    for per_mode in res["results"].values():
+        assert set(per_mode) == {"simple", "lagged", "full"}
+        assert all(0 < v["min_s"] <= v["median_s"] for v in per_mode.values())
+        assert per_mode["full"]["full_over_this"] == 1.0
+        assert per_mode["simple"]["full_over_this"] == per_mode["full"]["median_s"] / per_mode["simple"]["median_s"]
+    assert "| linear |" in r.stdout and "full / lagged" in r.stdout
+    bad = subprocess.run([sys.executable, "-m", "quadtorch.bench.iteration_cost", "--modes", "simple,none"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert bad.returncode != 0 and "--modes" in bad.stderr

@@ -1,0 +1,132 @@
+"""Cost of one BPTT training iteration per gradient mode, and the policy's share of it.
+
+    python -m quadtorch.bench.iteration_cost                       # state task, 100 envs
+    python -m quadtorch.bench.iteration_cost --hidden 512,512 --hidden linear --iterations 12
+    python -m quadtorch.bench.iteration_cost -- device=cuda num_envs=1000
+
+One iteration is what ``train.py`` runs: a 150-step rollout of every environment, the backward
+pass of the mean return, gradient clipping and the Adam step (:meth:`BPTT.train_iteration`).
+For each policy width, one BPTT instance per mode starts from the same parameters and the
+iterations are timed round-robin (mode after mode), so that a machine that speeds up or slows
+down during the measurement shifts every mode alike; the median and the minimum over
+``--iterations`` are reported with the full mode's time over each mode's.
+
+Running the same modes with a linear policy (``--hidden linear``, no hidden layer) leaves the
+simulator, its gradients and the per-step overhead: the difference to the paper's 512x512 MLP
+is what the policy's forward and backward products cost, which every mode pays alike. Anything
+after ``--`` is a Hydra override of the training config (``conf/config.yaml``).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from typing import Sequence
+
+import torch
+
+from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
+
+BASE = ("obs=state", "algo=bptt", "algo.grad_full_from=null", "num_envs=100", "progress=false")
+
+
+def parse_hidden(text: str) -> list[int]:
+    """``"512,512"`` -> ``[512, 512]``; ``"linear"`` (or empty) -> ``[]``."""
+    text = text.strip()
+    if text in ("", "linear", "none"):
+        return []
+    return [int(x) for x in text.split(",") if x]
+
+
+def hidden_label(hidden: Sequence[int]) -> str:
+    return "x".join(str(h) for h in hidden) if hidden else "linear"
+
+
+def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int], iterations: int,
+            warmup_iterations: int = 2, seed: int = 0) -> dict[str, dict[str, float]]:
+    """Round-robin timing of ``iterations`` BPTT iterations per mode for one policy width."""
+    from quadtorch.algorithms.bptt import BPTT
+    from quadtorch.config import load_config, make_task
+    from quadtorch.training import build_policy
+
+    bad = [m for m in modes if m not in DIFFERENTIABLE_MODES]
+    if bad or not modes:
+        raise ValueError(f"modes must be a non-empty subset of {DIFFERENTIABLE_MODES}, got {list(modes)}")
+    if iterations < 1:
+        raise ValueError(f"iterations must be positive, got {iterations}")
+    algos = {}
+    for mode in modes:
+        cfg = load_config([*BASE, *overrides, f"algo.grad={mode}", f"seed={seed}",
+                           f"policy.hidden=[{','.join(str(h) for h in hidden)}]"])
+        task = make_task(cfg, grad=mode)
+        torch.manual_seed(seed)                  # the same initial parameters in every mode
+        algo = BPTT(cfg, task, build_policy(cfg, task))
+        algo.warmup()                            # compiles the step for this mode
+        for i in range(warmup_iterations):
+            algo.train_iteration(i)
+        algos[mode] = algo
+    times: dict[str, list[float]] = {m: [] for m in modes}
+    for r in range(iterations):
+        for mode, algo in algos.items():
+            t0 = time.perf_counter()
+            algo.train_iteration(warmup_iterations + r)
+            times[mode].append(time.perf_counter() - t0)
+    res = {m: {"median_s": statistics.median(t), "min_s": min(t)} for m, t in times.items()}
+    if "full" in res:
+        for m in res:
+            res[m]["full_over_this"] = res["full"]["median_s"] / res[m]["median_s"]
+    return res
+
+
+def markdown(results: dict[str, dict[str, dict[str, float]]], modes: Sequence[str], envs: int, machine: str) -> str:
+    lines = [f"BPTT iteration cost, {envs} envs, round-robin timing (median, min) — {machine}", "",
+             "| policy | " + " | ".join(f"{m} s / it" for m in modes)
+             + ("".join(f" | full / {m}" for m in modes if m != "full") if "full" in modes else "") + " |",
+             "|---|" + "---|" * (len(modes) + (len(modes) - 1 if "full" in modes else 0))]
+    for label, res in results.items():
+        cells = [f"{res[m]['median_s']:.3f} ({res[m]['min_s']:.3f})" for m in modes]
+        if "full" in modes:
+            cells += [f"{res[m]['full_over_this']:.2f}x" for m in modes if m != "full"]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def run(overrides: Sequence[str], modes: Sequence[str], hiddens: Sequence[Sequence[int]], iterations: int,
+        warmup_iterations: int = 2) -> dict:
+    from quadtorch.bench.sim_speed import machine_description
+    from quadtorch.config import load_config, resolve_device
+
+    cfg = load_config([*BASE, *overrides])
+    machine = machine_description(resolve_device(cfg.device))
+    results = {hidden_label(h): measure(overrides, modes, h, iterations, warmup_iterations) for h in hiddens}
+    return {"machine": machine, "envs": int(cfg.num_envs), "modes": list(modes), "iterations": iterations,
+            "results": results, "table": markdown(results, modes, int(cfg.num_envs), machine)}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--modes", default=",".join(DIFFERENTIABLE_MODES), help=f"subset of {DIFFERENTIABLE_MODES}")
+    ap.add_argument("--hidden", action="append", default=None,
+                    help="policy hidden widths, e.g. 512,512 or linear; repeat for several (default: 512,512 and linear)")
+    ap.add_argument("--iterations", type=int, default=10, help="timed iterations per mode")
+    ap.add_argument("--warmup-iterations", type=int, default=2, help="untimed iterations after compilation")
+    ap.add_argument("--json", default=None, help="write the results to this JSON file")
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides of the training config (after --)")
+    args = ap.parse_args(argv)
+    modes = [m for m in args.modes.split(",") if m]
+    for m in modes:
+        if m not in DIFFERENTIABLE_MODES:
+            ap.error(f"--modes: unknown mode {m!r}; choose from {DIFFERENTIABLE_MODES}")
+    if args.iterations < 1:
+        ap.error("--iterations must be positive")
+    hiddens = [parse_hidden(h) for h in (args.hidden or ["512,512", "linear"])]
+    out = run(args.overrides, modes, hiddens, args.iterations, args.warmup_iterations)
+    print(out["table"])
+    if args.json:
+        from quadtorch.bench.common import write_json
+        write_json(args.json, {k: v for k, v in out.items() if k != "table"})
+    return out
+
+
+if __name__ == "__main__":
+    main()
