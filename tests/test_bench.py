@@ -102,9 +102,11 @@ def test_ablation_pretraining_end_to_end(tmp_path):
 
 
 def test_ablation_gradient_end_to_end(tmp_path):
-    _run_module("quadtorch.bench.ablation_gradient", tmp_path, *TINY)
+    _run_module("quadtorch.bench.ablation_gradient", tmp_path, *TINY, "round_robin_iterations=2")
     res = json.loads((tmp_path / "results.json").read_text())
     modes = {"simple", "lagged", "full"}
+    rr = res["round_robin_seconds_per_iteration"]
+    assert set(rr) == modes and rr["full"]["full_over_this"] == 1.0 and all(v["median_s"] > 0 for v in rr.values())
     assert set(res["final_eval_return"]) == modes and set(res["speedup_per_iteration"]) == {"simple", "lagged"}
     assert set(res["gradient_cosine"]) == {"init", "trained_simple", "trained_lagged", "trained_full"}
     for per_policy in res["gradient_cosine"].values():
