@@ -102,10 +102,10 @@ def test_ablation_pretraining_end_to_end(tmp_path):
 
 
 def test_ablation_gradient_end_to_end(tmp_path):
-    _run_module("quadtorch.bench.ablation_gradient", tmp_path, *TINY, "round_robin_iterations=2")
+    _run_module("quadtorch.bench.ablation_gradient", tmp_path, *TINY, "interleaved_iterations=2")
     res = json.loads((tmp_path / "results.json").read_text())
     modes = {"simple", "lagged", "full"}
-    rr = res["round_robin_seconds_per_iteration"]
+    rr = res["interleaved_seconds_per_iteration"]
     assert set(rr) == modes and rr["full"]["full_over_this"] == 1.0 and all(v["median_s"] > 0 for v in rr.values())
     assert set(res["final_eval_return"]) == modes and set(res["speedup_per_iteration"]) == {"simple", "lagged"}
     assert set(res["gradient_cosine"]) == {"init", "trained_simple", "trained_lagged", "trained_full"}
@@ -177,13 +177,13 @@ def test_feature_probe_end_to_end(tmp_path):
 
 
 def test_iteration_cost_end_to_end(tmp_path):
-    """Round-robin iteration timing, tiny scale: every mode and policy width measured, JSON and table."""
+    """Iteration timing with the modes taking turns, tiny scale: every mode and policy width measured, JSON and table."""
     from quadtorch.bench.iteration_cost import hidden_label, parse_hidden
 
     assert parse_hidden("512,512") == [512, 512] and parse_hidden("linear") == [] and hidden_label([]) == "linear"
     out = tmp_path / "cost.json"
     r = subprocess.run([sys.executable, "-m", "quadtorch.bench.iteration_cost", "--iterations", "2",
-                        "--warmup-iterations", "0", "--hidden", "8,8", "--hidden", "linear", "--json", str(out), "--",
+                        "--warmup-iterations", "0", "--block", "1", "--hidden", "8,8", "--hidden", "linear", "--json", str(out), "--",
                         "compile=false", "num_envs=4", "task.episode_steps=3", "task.sim_dt=0.005", "threads=2"],
                        capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]

@@ -5,7 +5,7 @@ device: cpu
 seeds: [0, 1]
 modes: [simple, lagged, full]   # gradient modes compared; "full" is the reference and must be listed
 extra: []
-round_robin_iterations: 10   # training iterations per mode timed in turn after the runs (0: skip)
+interleaved_iterations: 10   # training iterations per mode timed after the runs, modes taking turns (bench.iteration_cost; 0: skip)
 out: results/ablation_gradient_${scale}
 scales:
   cpu:

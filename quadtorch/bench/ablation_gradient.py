@@ -10,7 +10,7 @@ and ``full`` (autodiff through the full model, the reference). All runs of a see
 same policy parameters and see the same initial states (the forward pass is the full model in
 each). Reports return against iterations and against wall time (one figure), the speed and peak
 memory of each mode (``quadtorch.bench.sim_speed`` at the same environment count), the seconds
-per training iteration of every mode timed in turn (``quadtorch.bench.iteration_cost``), and the
+per training iteration of every mode, the modes taking turns (``quadtorch.bench.iteration_cost``), and the
 cosine similarity between each surrogate gradient and the full-model gradient of the mean
 return with respect to the policy parameters over one training window, at initialisation and
 at the policy each mode trained. Settings: ``conf/experiment/ablation_gradient.yaml``.
@@ -86,9 +86,9 @@ def run(cfg: DictConfig) -> dict:
     dev = torch.device(cfg.device)
     speed = {m: run_cell(n_envs, m, dev, torch.float32, int(run_cfg.task.episode_steps), 3, bool(run_cfg.compile),
                          [int(h) for h in run_cfg.policy.hidden]) for m in modes}
-    # seconds per training iteration, every mode timed in turn (robust to the machine's drift)
-    round_robin = measure_iterations(base, modes, [int(h) for h in run_cfg.policy.hidden],
-                                     int(cfg.round_robin_iterations)) if int(cfg.round_robin_iterations) > 0 else None
+    # seconds per training iteration, the modes taking turns in blocks (drift reaches every mode alike)
+    interleaved = measure_iterations(base, modes, [int(h) for h in run_cfg.policy.hidden],
+                                     int(cfg.interleaved_iterations)) if int(cfg.interleaved_iterations) > 0 else None
     # gradient agreement at initialisation and at the policy each mode trained (first seed)
     seed0 = int(cfg.seeds[0])
     cos = {"init": gradient_cosine(base, None, seed0, modes)}
@@ -110,7 +110,7 @@ def run(cfg: DictConfig) -> dict:
               "speedup_per_iteration": {m: per_iter["full"] / per_iter[m] for m in modes if m != "full"},
               "benchmark": {m: {"steps_per_s": speed[m]["steps_per_s"], "peak_mem_mb": speed[m]["peak_mem_mb"]}
                             for m in speed},
-              "round_robin_seconds_per_iteration": round_robin,
+              "interleaved_seconds_per_iteration": interleaved,
               "gradient_cosine": cos, "envs": n_envs, "seeds": list(cfg.seeds)}
     write_json(out / "results.json", result)
     lines = [f"Gradient ablation ({cfg.scale} scale, {n_envs} envs, seeds {list(cfg.seeds)})", "",
@@ -120,10 +120,10 @@ def run(cfg: DictConfig) -> dict:
     lines.append("| training s / iteration | " + " | ".join(f"{per_iter[m]:.3f}" for m in modes) + " |")
     lines.append("| full s / iteration over this | " + " | ".join(
         f"{result['speedup_per_iteration'][m]:.2f}x" if m != "full" else "1x" for m in modes) + " |")
-    if round_robin is not None:
-        lines.append("| round-robin s / iteration | " + " | ".join(f"{round_robin[m]['median_s']:.3f}" for m in modes) + " |")
-        lines.append("| full over this, round-robin | " + " | ".join(
-            f"{round_robin[m]['full_over_this']:.2f}x" if m != "full" else "1x" for m in modes) + " |")
+    if interleaved is not None:
+        lines.append("| interleaved s / iteration | " + " | ".join(f"{interleaved[m]['median_s']:.3f}" for m in modes) + " |")
+        lines.append("| full over this, interleaved | " + " | ".join(
+            f"{interleaved[m]['full_over_this']:.2f}x" if m != "full" else "1x" for m in modes) + " |")
     lines.append("| benchmark steps/s | " + " | ".join(f"{speed[m]['steps_per_s']:,.0f}" for m in modes) + " |")
     lines.append("| benchmark peak MB | " + " | ".join(f"{speed[m]['peak_mem_mb']:,.1f}" for m in modes) + " |")
     surrogates = [m for m in modes if m != "full"]

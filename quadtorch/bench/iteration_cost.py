@@ -6,10 +6,11 @@
 
 One iteration is what ``train.py`` runs: a 150-step rollout of every environment, the backward
 pass of the mean return, gradient clipping and the Adam step (:meth:`BPTT.train_iteration`).
-For each policy width, one BPTT instance per mode starts from the same parameters and the
-iterations are timed round-robin (mode after mode), so that a machine that speeds up or slows
-down during the measurement shifts every mode alike; the median and the minimum over
-``--iterations`` are reported with the full mode's time over each mode's.
+For each policy width, one BPTT instance per mode starts from the same parameters; the modes
+take turns in blocks of consecutive iterations (``--block`` timed ones after one untimed, see
+:func:`measure`), so that a machine that speeds up or slows down during the measurement shifts
+every mode alike; the median and the minimum over ``--iterations`` are reported with the full
+mode's time over each mode's.
 
 Running the same modes with a linear policy (``--hidden linear``, no hidden layer) leaves the
 simulator, its gradients and the per-step overhead: the difference to the paper's 512x512 MLP
@@ -43,8 +44,15 @@ def hidden_label(hidden: Sequence[int]) -> str:
 
 
 def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int], iterations: int,
-            warmup_iterations: int = 2, seed: int = 0) -> dict[str, dict[str, float]]:
-    """Round-robin timing of ``iterations`` BPTT iterations per mode for one policy width."""
+            warmup_iterations: int = 2, seed: int = 0, block: int = 4) -> dict[str, dict[str, float]]:
+    """Seconds per BPTT iteration of every mode for one policy width, ``iterations`` timed per mode.
+
+    The modes take turns in blocks of ``block`` consecutive iterations (``A A A A B B B B C C C C A
+    ...``), so that drift of the machine's speed reaches every mode alike, while each mode runs
+    back to back as in a training run. The first iteration of a block is not timed: it pays for
+    the heap and caches the previous mode left behind (a full-model iteration frees a graph of
+    about 130 MB at 100 envs), a cost no single-mode training run has.
+    """
     from quadtorch.algorithms.bptt import BPTT
     from quadtorch.config import load_config, make_task
     from quadtorch.training import build_policy
@@ -52,8 +60,8 @@ def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int
     bad = [m for m in modes if m not in DIFFERENTIABLE_MODES]
     if bad or not modes:
         raise ValueError(f"modes must be a non-empty subset of {DIFFERENTIABLE_MODES}, got {list(modes)}")
-    if iterations < 1:
-        raise ValueError(f"iterations must be positive, got {iterations}")
+    if iterations < 1 or block < 1:
+        raise ValueError(f"iterations and block must be positive, got {iterations} and {block}")
     algos = {}
     for mode in modes:
         cfg = load_config([*BASE, *overrides, f"algo.grad={mode}", f"seed={seed}",
@@ -66,11 +74,16 @@ def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int
             algo.train_iteration(i)
         algos[mode] = algo
     times: dict[str, list[float]] = {m: [] for m in modes}
-    for r in range(iterations):
+    count = {m: warmup_iterations for m in modes}
+    while any(len(t) < iterations for t in times.values()):
         for mode, algo in algos.items():
-            t0 = time.perf_counter()
-            algo.train_iteration(warmup_iterations + r)
-            times[mode].append(time.perf_counter() - t0)
+            algo.train_iteration(count[mode])    # first of the block: untimed
+            count[mode] += 1
+            for _ in range(min(block, iterations - len(times[mode]))):
+                t0 = time.perf_counter()
+                algo.train_iteration(count[mode])
+                times[mode].append(time.perf_counter() - t0)
+                count[mode] += 1
     res = {m: {"median_s": statistics.median(t), "min_s": min(t)} for m, t in times.items()}
     if "full" in res:
         for m in res:
@@ -79,7 +92,7 @@ def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int
 
 
 def markdown(results: dict[str, dict[str, dict[str, float]]], modes: Sequence[str], envs: int, machine: str) -> str:
-    lines = [f"BPTT iteration cost, {envs} envs, round-robin timing (median, min) — {machine}", "",
+    lines = [f"BPTT iteration cost, {envs} envs, modes in turns of consecutive iterations (median, min) — {machine}", "",
              "| policy | " + " | ".join(f"{m} s / it" for m in modes)
              + ("".join(f" | full / {m}" for m in modes if m != "full") if "full" in modes else "") + " |",
              "|---|" + "---|" * (len(modes) + (len(modes) - 1 if "full" in modes else 0))]
@@ -92,14 +105,15 @@ def markdown(results: dict[str, dict[str, dict[str, float]]], modes: Sequence[st
 
 
 def run(overrides: Sequence[str], modes: Sequence[str], hiddens: Sequence[Sequence[int]], iterations: int,
-        warmup_iterations: int = 2) -> dict:
+        warmup_iterations: int = 2, block: int = 4) -> dict:
     from quadtorch.bench.sim_speed import machine_description
     from quadtorch.config import load_config, resolve_device
 
     cfg = load_config([*BASE, *overrides])
     machine = machine_description(resolve_device(cfg.device))
-    results = {hidden_label(h): measure(overrides, modes, h, iterations, warmup_iterations) for h in hiddens}
-    return {"machine": machine, "envs": int(cfg.num_envs), "modes": list(modes), "iterations": iterations,
+    results = {hidden_label(h): measure(overrides, modes, h, iterations, warmup_iterations, block=block)
+               for h in hiddens}
+    return {"machine": machine, "envs": int(cfg.num_envs), "modes": list(modes), "iterations": iterations, "block": block,
             "results": results, "table": markdown(results, modes, int(cfg.num_envs), machine)}
 
 
@@ -110,6 +124,7 @@ def main(argv: list[str] | None = None) -> dict:
                     help="policy hidden widths, e.g. 512,512 or linear; repeat for several (default: 512,512 and linear)")
     ap.add_argument("--iterations", type=int, default=10, help="timed iterations per mode")
     ap.add_argument("--warmup-iterations", type=int, default=2, help="untimed iterations after compilation")
+    ap.add_argument("--block", type=int, default=4, help="timed consecutive iterations per turn of a mode")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides of the training config (after --)")
     args = ap.parse_args(argv)
@@ -117,10 +132,10 @@ def main(argv: list[str] | None = None) -> dict:
     for m in modes:
         if m not in DIFFERENTIABLE_MODES:
             ap.error(f"--modes: unknown mode {m!r}; choose from {DIFFERENTIABLE_MODES}")
-    if args.iterations < 1:
-        ap.error("--iterations must be positive")
+    if args.iterations < 1 or args.block < 1:
+        ap.error("--iterations and --block must be positive")
     hiddens = [parse_hidden(h) for h in (args.hidden or ["512,512", "linear"])]
-    out = run(args.overrides, modes, hiddens, args.iterations, args.warmup_iterations)
+    out = run(args.overrides, modes, hiddens, args.iterations, args.warmup_iterations, args.block)
     print(out["table"])
     if args.json:
         from quadtorch.bench.common import write_json
