@@ -49,9 +49,10 @@ def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int
 
     The modes take turns in blocks of ``block`` consecutive iterations (``A A A A B B B B C C C C A
     ...``), so that drift of the machine's speed reaches every mode alike, while each mode runs
-    back to back as in a training run. The first iteration of a block is not timed: it pays for
-    the heap and caches the previous mode left behind (a full-model iteration frees a graph of
-    about 130 MB at 100 envs), a cost no single-mode training run has.
+    back to back as in a training run. The first iteration of a block is not timed: right after
+    another mode's iteration a mode runs measurably slower (simple, 100 envs, 2 CPU cores: 0.52 s
+    in one-iteration turns with the other modes against 0.45 s alone), an effect of the heap and
+    caches the other mode leaves behind that no single-mode training run has.
     """
     from quadtorch.algorithms.bptt import BPTT
     from quadtorch.config import load_config, make_task
@@ -66,6 +67,8 @@ def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int
     for mode in modes:
         cfg = load_config([*BASE, *overrides, f"algo.grad={mode}", f"seed={seed}",
                            f"policy.hidden=[{','.join(str(h) for h in hidden)}]"])
+        if cfg.get("threads") is not None:
+            torch.set_num_threads(int(cfg.threads))
         task = make_task(cfg, grad=mode)
         torch.manual_seed(seed)                  # the same initial parameters in every mode
         algo = BPTT(cfg, task, build_policy(cfg, task))
