@@ -24,8 +24,8 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from quadtorch.bench.common import (as_list, paired_curves_figure, run_training, scale_overrides, write_json,
-                                    write_table)
+from quadtorch.bench.common import (as_list, make_bptt, paired_curves_figure, run_training, scale_overrides,
+                                    write_json, write_table)
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 
@@ -35,21 +35,13 @@ def gradient_cosine(overrides: list[str], policy_state: dict | None, seed: int, 
     """Cosine similarity between each surrogate gradient and the full-model gradient of one window's
     mean return, for one policy (``policy_state``, or the seed's initial parameters) and the same
     initial states in every mode."""
-    from quadtorch.algorithms.bptt import BPTT
-    from quadtorch.config import load_config, make_task
-    from quadtorch.training import build_policy
-
-    cfg = load_config(list(overrides) + ["compile=false", f"seed={seed}"])
     grads, returns = {}, {}
     for mode in tuple(m for m in modes if m != "full") + ("full",):
-        task = make_task(cfg, grad=mode)
-        torch.manual_seed(seed)           # the same initial parameters in every mode
-        policy = build_policy(cfg, task)
+        algo = make_bptt([*overrides, "compile=false"], mode, seed)
+        policy = algo.policy
         if policy_state is not None:
             policy.load_state_dict(policy_state)
-        algo = BPTT(cfg, task, policy)
-        task.grad = mode
-        task.seed(seed)
+        algo.task.seed(seed)
         ret = algo.rollout()
         policy.zero_grad(set_to_none=True)
         (-ret.mean()).backward()

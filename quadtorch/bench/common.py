@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from quadtorch.config import load_config
@@ -31,6 +32,20 @@ def run_training(overrides: Sequence[str], out_dir: str | Path) -> dict[str, Any
     (out / "curve.json").write_text(json.dumps(run.curve))
     (out / "overrides.json").write_text(json.dumps(list(overrides)))
     return {"summary": summary, "curve": run.curve, "out": str(out)}
+
+
+def make_bptt(overrides: Sequence[str], mode: str, seed: int):
+    """A :class:`~quadtorch.algorithms.bptt.BPTT` on its own task for gradient mode ``mode``, built from
+    ``conf/config.yaml`` + ``overrides``; the policy's initial parameters depend on ``seed`` only, so
+    every mode of one seed starts from the same policy."""
+    from quadtorch.algorithms.bptt import BPTT
+    from quadtorch.config import make_task
+    from quadtorch.training import build_policy
+
+    cfg = load_config([*overrides, f"algo.grad={mode}", f"seed={seed}"])
+    task = make_task(cfg, grad=mode)
+    torch.manual_seed(seed)
+    return BPTT(cfg, task, build_policy(cfg, task))
 
 
 def as_list(x) -> list[str]:

@@ -54,9 +54,7 @@ def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int
     in one-iteration turns with the other modes against 0.45 s alone), an effect of the heap and
     caches the other mode leaves behind that no single-mode training run has.
     """
-    from quadtorch.algorithms.bptt import BPTT
-    from quadtorch.config import load_config, make_task
-    from quadtorch.training import build_policy
+    from quadtorch.bench.common import make_bptt
 
     bad = [m for m in modes if m not in DIFFERENTIABLE_MODES]
     if bad or not modes:
@@ -65,13 +63,9 @@ def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int
         raise ValueError(f"iterations and block must be positive, got {iterations} and {block}")
     algos = {}
     for mode in modes:
-        cfg = load_config([*BASE, *overrides, f"algo.grad={mode}", f"seed={seed}",
-                           f"policy.hidden=[{','.join(str(h) for h in hidden)}]"])
-        if cfg.get("threads") is not None:
-            torch.set_num_threads(int(cfg.threads))
-        task = make_task(cfg, grad=mode)
-        torch.manual_seed(seed)                  # the same initial parameters in every mode
-        algo = BPTT(cfg, task, build_policy(cfg, task))
+        algo = make_bptt([*BASE, *overrides, f"policy.hidden=[{','.join(str(h) for h in hidden)}]"], mode, seed)
+        if algo.cfg.get("threads") is not None:
+            torch.set_num_threads(int(algo.cfg.threads))
         algo.warmup()                            # compiles the step for this mode
         for i in range(warmup_iterations):
             algo.train_iteration(i)
