@@ -47,8 +47,9 @@ def cam_cfg() -> dict:
 def make_task(num_envs: int = 2, obs: str = "state", grad: str = "simple", dtype=torch.float32,
               delay: float | None = None, randomize: bool = False, seed: int = 0,
               task_overrides: dict | None = None, quad_overrides: dict | None = None,
-              cam_overrides: dict | None = None) -> HoverTask:
-    """A :class:`HoverTask` from the YAML configs (never compiled)."""
+              cam_overrides: dict | None = None, device: str | torch.device = "cpu", compile: bool = False
+              ) -> HoverTask:
+    """A :class:`HoverTask` from the YAML configs (eager unless ``compile``)."""
     task_cfg = load_group("task", "hover")
     task_cfg.update(task_overrides or {})
     quad_cfg = load_group("quadrotor", "example")
@@ -58,7 +59,7 @@ def make_task(num_envs: int = 2, obs: str = "state", grad: str = "simple", dtype
     if delay is None:
         delay = float(group_config("obs", obs).delay)
     return HoverTask(task_cfg, quad_cfg, cam_cfg, num_envs, obs=obs, grad=grad, dtype=dtype, delay=delay,
-                     randomize=randomize, seed=seed, compile=False)
+                     randomize=randomize, seed=seed, device=device, compile=compile)
 
 
 @pytest.fixture

@@ -14,11 +14,12 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from conftest import load_group
+from conftest import make_task
 from quadtorch.config import load_config
 from quadtorch.envs import QuadrotorHoverEnv
 from quadtorch.tasks import HoverTask
 from quadtorch.training import Run
+from quadtorch.utils.rotations import exp_so3
 
 DEVICE = os.environ.get("QUADTORCH_TEST_DEVICE", "cuda")
 
@@ -33,21 +34,12 @@ def _available(name: str) -> bool:
 pytestmark = pytest.mark.skipif(not _available(DEVICE), reason=f"device {DEVICE!r} not available")
 
 
-def _task(device, grad: str, obs: str = "state", n: int = 5, dtype=torch.float64, compile: bool = False,
-          randomize: bool = False) -> HoverTask:
-    delay = 0.03 if obs == "state" else 0.05
-    return HoverTask(load_group("task", "hover"), load_group("quadrotor", "example"), load_group("camera", "example"),
-                     n, obs=obs, grad=grad, device=device, dtype=dtype, delay=delay, randomize=randomize, seed=0,
-                     compile=compile)
-
-
 def _start(task: HoverTask, device) -> None:
     """The same tilted, moving initial states on every device (the generators' streams differ)."""
     n = task.num_envs
     g = torch.Generator().manual_seed(5)
     p = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64) + 0.5 * torch.rand(n, 3, generator=g, dtype=torch.float64)
     angle = 0.3 * torch.randn(n, 3, generator=g, dtype=torch.float64)
-    from quadtorch.utils.rotations import exp_so3
     R = exp_so3(angle)
     v = 0.5 * torch.randn(n, 3, generator=g, dtype=torch.float64)
     w = 0.5 * torch.randn(n, 3, generator=g, dtype=torch.float64)
@@ -73,7 +65,7 @@ def test_step_and_gradients_match_the_cpu(grad, obs):
                                 0.5 * torch.randn(8, 5, 3, generator=g, dtype=torch.float64)), -1)
     results = {}
     for device in ("cpu", DEVICE):
-        task = _task(device, grad, obs)
+        task = make_task(5, obs=obs, grad=grad, dtype=torch.float64, device=device)
         _start(task, device)
         a = actions.to(device).requires_grad_()
         total, obs_last = _rollout(task, a)
@@ -88,7 +80,7 @@ def test_compiled_float32_step_matches_eager():
     outs = {}
     actions = torch.tensor([9.81, 0.2, -0.1, 0.05]).expand(6, 5, 4).contiguous()
     for compile in (False, True):
-        task = _task(DEVICE, "lagged", n=5, dtype=torch.float32, compile=compile)
+        task = make_task(5, grad="lagged", device=DEVICE, compile=compile)
         _start(task, DEVICE)
         a = actions.to(DEVICE).requires_grad_()
         total, obs = _rollout(task, a)
@@ -99,7 +91,7 @@ def test_compiled_float32_step_matches_eager():
 
 
 def test_generator_and_state_live_on_the_device():
-    task = _task(DEVICE, "simple", n=4, dtype=torch.float32, randomize=True)
+    task = make_task(4, grad="simple", randomize=True, device=DEVICE)
     task.reset()
     dev = torch.device(DEVICE)
     assert task.generator.device.type == dev.type
@@ -129,7 +121,7 @@ def test_training_on_the_device_exports_a_cpu_policy(tmp_path, algo):
     ckpt = torch.load(tmp_path / "checkpoint.pt", map_location="cpu", weights_only=False)
     assert ckpt["iteration"] == 2
     exported = torch.jit.load(str(tmp_path / "policy.pt"), map_location="cpu")
-    cpu_task = _task("cpu", "none", n=3, dtype=torch.float32)
+    cpu_task = make_task(3, grad="none")
     with torch.no_grad():
         u = exported(cpu_task.raw_observation(cpu_task.state))
     assert u.shape == (3, 4) and torch.isfinite(u).all()

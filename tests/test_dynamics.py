@@ -153,8 +153,6 @@ def test_simple_step_hand_vjp_equals_autograd():
 
 
 # ------------------------------------------------------------------------------- surrogate
-
-
 def test_surrogate_forward_equals_full_and_backward_equals_simple_model(params64):
     P = params64
     sched = delay_schedule(0.03, 0.02, 0.001)
