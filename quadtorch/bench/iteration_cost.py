@@ -1,6 +1,6 @@
 """Cost of one BPTT training iteration per gradient mode, and the policy's share of it.
 
-    python -m quadtorch.bench.iteration_cost                       # state task, 100 envs
+    python -m quadtorch.bench.iteration_cost                       # the gradient ablation's setting
     python -m quadtorch.bench.iteration_cost --hidden 512,512 --hidden linear --iterations 12
     python -m quadtorch.bench.iteration_cost -- device=cuda num_envs=1000
 
@@ -28,7 +28,14 @@ import torch
 
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 
-BASE = ("obs=state", "algo=bptt", "algo.grad_full_from=null", "num_envs=100", "progress=false")
+
+def ablation_setting() -> list[str]:
+    """The gradient ablation's training setting (``conf/experiment/ablation_gradient.yaml``, its scale's
+    ``common`` overrides: state task, 100 envs, no switch to full gradients), the default here."""
+    from quadtorch.bench.common import scale_overrides
+    from quadtorch.config import load_config
+
+    return ["progress=false", *scale_overrides(load_config(config_name="experiment/ablation_gradient"), "common")]
 
 
 def parse_hidden(text: str) -> list[int]:
@@ -45,7 +52,8 @@ def hidden_label(hidden: Sequence[int]) -> str:
 
 def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int], iterations: int,
             warmup_iterations: int = 2, seed: int = 0, block: int = 4) -> dict[str, dict[str, float]]:
-    """Seconds per BPTT iteration of every mode for one policy width, ``iterations`` timed per mode.
+    """Seconds per BPTT iteration of every mode for one policy width, ``iterations`` timed per mode,
+    with ``conf/config.yaml`` + ``overrides``.
 
     The modes take turns in blocks of ``block`` consecutive iterations (``A A A A B B B B C C C C A
     ...``), so that drift of the machine's speed reaches every mode alike, while each mode runs
@@ -63,7 +71,7 @@ def measure(overrides: Sequence[str], modes: Sequence[str], hidden: Sequence[int
         raise ValueError(f"iterations and block must be positive, got {iterations} and {block}")
     algos = {}
     for mode in modes:
-        algo = make_bptt([*BASE, *overrides, f"policy.hidden=[{','.join(str(h) for h in hidden)}]"], mode, seed)
+        algo = make_bptt([*overrides, f"policy.hidden=[{','.join(str(h) for h in hidden)}]"], mode, seed)
         if algo.cfg.get("threads") is not None:
             torch.set_num_threads(int(algo.cfg.threads))
         algo.warmup()                            # compiles the step for this mode
@@ -106,7 +114,8 @@ def run(overrides: Sequence[str], modes: Sequence[str], hiddens: Sequence[Sequen
     from quadtorch.bench.sim_speed import machine_description
     from quadtorch.config import load_config, resolve_device
 
-    cfg = load_config([*BASE, *overrides])
+    overrides = [*ablation_setting(), *overrides]
+    cfg = load_config(overrides)
     machine = machine_description(resolve_device(cfg.device))
     results = {hidden_label(h): measure(overrides, modes, h, iterations, warmup_iterations, block=block)
                for h in hiddens}
