@@ -1,6 +1,7 @@
 # quadtorch: top-level configuration. Every physical constant and hyperparameter lives in the
 # YAML files of the groups below; `python train.py key=value` overrides any of them.
 defaults:
+  - _self_               # first: the groups below may set top-level keys (num_envs, iterations)
   - quadrotor: example
   - camera: example
   - task: hover
@@ -9,7 +10,8 @@ defaults:
   # obs-specific settings of the algorithm (network width, learning rate, ...)
   - algo_obs: ${algo}_${obs}
   - eval: default
-  - _self_
+  # laptop (default): minutes on a CPU | paper: the paper's settings, for a GPU (conf/scale/)
+  - scale: laptop
 
 seed: 0
 device: cpu            # cpu | cuda | cuda:N

@@ -4,7 +4,13 @@ Loads ``checkpoint.pt`` of a run (it stores the run's full config), rebuilds the
 the 3 s and the 10 s evaluation and prints their metrics as JSON; plots (3D and top-down
 trajectories, position error over time) go to ``out`` (default: ``<run dir>/evaluation/``).
 Further ``key=value`` arguments override the stored config, e.g. ``eval.num_envs=1024``,
-``eval.init=throw`` (the recovery stress test), ``task.randomize=false`` or ``device=cuda``.
+``eval.init=throw`` (the recovery stress test: 10 s from throws, success, crashes and the time
+until the vehicle is stable), ``task.randomize=false`` or ``device=cuda``.
+
+``python -m quadtorch.evaluate policy=PATH/policy.pt [key=value ...]`` flies an exported controller
+from its input contract alone (:mod:`quadtorch.evaluation.contract`), on initial states drawn
+with ``eval.seed`` (default: a seed the evaluation set does not use) from ``eval.init``, with the
+configuration of ``conf/`` plus the overrides (the observation type follows the file's input size).
 """
 from __future__ import annotations
 
@@ -47,15 +53,56 @@ def load_policy(checkpoint: str | Path, overrides: list[str] | None = None):
     return cfg, task, algo.act
 
 
+def evaluate_exported(path: str | Path, overrides: list[str]) -> dict:
+    """Metrics of an exported ``policy.pt`` flown from its contract (see the module docstring)."""
+    from quadtorch.config import load_config
+    from quadtorch.evaluation.contract import fly_exported, policy_input_size
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("policy", f"no exported policy at {str(path)!r}")
+    try:
+        policy = torch.jit.load(str(path), map_location="cpu")
+        n_in = policy_input_size(policy)
+    except (RuntimeError, AttributeError) as e:
+        raise ConfigError("policy", f"{str(path)!r} is not an exported quadtorch policy ({type(e).__name__})") from None
+    kind = {27: "state", 82: "features"}.get(n_in)
+    if kind is None:
+        raise ConfigError("policy", f"{str(path)!r} takes {n_in} values; the contracts have 27 (state) or 82 (features)")
+    cfg = load_config([f"obs={kind}", "compile=false", "eval.seed=777", *overrides])
+    task = make_task(cfg, num_envs=int(cfg.eval.num_envs), grad="none", seed=int(cfg.eval.seed))
+    report = {"policy": str(path), "observation": kind, "init": str(cfg.eval.init), "seed": int(cfg.eval.seed)}
+    tol = cfg.eval.success
+    for seconds in (float(cfg.eval.seconds), float(cfg.eval.long_seconds)):
+        task.seed(int(cfg.eval.seed))
+        initial = task.sample_initial(init=str(cfg.eval.init))
+        res = fly_exported(policy, task, kind, initial, int(round(seconds / task.dt)))
+        import math
+        ok = ~res["crashed"] & (res["position_error"] < float(tol.position_tol)) & \
+            (res["speed"] < float(tol.velocity_tol)) & (res["cos_tilt"] > math.cos(math.radians(float(tol.tilt_tol_deg))))
+        report[f"{seconds:g}s"] = {"eval_return": round(float(res["return"].mean()), 5),
+                                   "success_rate": round(float(ok.float().mean()), 5),
+                                   "crash_rate": round(float(res["crashed"].float().mean()), 5)}
+    return report
+
+
 def main(argv: list[str] | None = None) -> dict:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = dict(a.split("=", 1) for a in argv if a.split("=", 1)[0] in ("checkpoint", "out"))
-    overrides = [a for a in argv if a.split("=", 1)[0] not in ("checkpoint", "out")]
+    args = dict(a.split("=", 1) for a in argv if a.split("=", 1)[0] in ("checkpoint", "out", "policy"))
+    overrides = [a for a in argv if a.split("=", 1)[0] not in ("checkpoint", "out", "policy")]
     for a in overrides:
         if "=" not in a:
             raise SystemExit(f"error: arguments are key=value, got {a!r}")
+    if "policy" in args:
+        try:
+            report = evaluate_exported(args["policy"], overrides)
+        except ConfigError as e:
+            raise SystemExit(f"error: {e}") from None
+        print(json.dumps(report, indent=2))
+        return report
     if "checkpoint" not in args:
-        raise SystemExit("usage: python -m quadtorch.evaluate checkpoint=PATH [out=DIR] [key=value ...]")
+        raise SystemExit("usage: python -m quadtorch.evaluate checkpoint=PATH [out=DIR] [key=value ...]\n"
+                         "       python -m quadtorch.evaluate policy=PATH/policy.pt [key=value ...]")
     try:
         cfg, task, act = load_policy(args["checkpoint"], overrides)
     except ConfigError as e:

@@ -24,7 +24,7 @@ from quadtorch.evaluation import EvalResult, Evaluator
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
 from quadtorch.policies import MLPPolicy, export_policy
 
-CURVE_COLUMNS = ("iteration", "env_steps", "wall_time_s", "eval_return", "success_rate")
+CURVE_COLUMNS = ("phase", "iteration", "env_steps", "wall_time_s", "eval_return", "success_rate")
 ALGORITHMS = ("bptt", "ppo")
 
 
@@ -70,6 +70,32 @@ def build_algorithm(cfg: DictConfig, task, policy):
     return PPO(cfg, task, policy)
 
 
+def teacher_config(cfg: DictConfig) -> DictConfig:
+    """The configuration of a feature run's privileged teacher: the run's own (vehicle, task, camera,
+    evaluation, seed, device, and the feature task's command delay) with ``teacher.config`` merged
+    on top (a state observation, its network, learning rate, gradient mode and budget)."""
+    t = OmegaConf.merge(cfg, cfg.teacher.config)
+    t.teacher.enabled = False
+    t.pretrain.enabled = False
+    t.resume = None
+    t.export = True
+    if t.obs.type != "state":
+        raise ConfigError("teacher.config.obs.type", f"the teacher flies on the state, got {t.obs.type!r}")
+    return t
+
+
+def load_teacher(path: str | Path, device: torch.device, state_dim: int):
+    """An exported state policy (``policy.pt``) as a function of the raw state observation."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("teacher.policy", f"no exported policy at {str(path)!r} (train one with `python train.py`)")
+    teacher = torch.jit.load(str(path), map_location=str(device))
+    n = int(teacher.obs_scale.numel())
+    if n != state_dim:
+        raise ConfigError("teacher.policy", f"{str(path)!r} takes {n} observation values; a state policy takes {state_dim}")
+    return teacher
+
+
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """Write ``payload`` atomically (temporary file in the same folder, then rename)."""
     tmp = path.with_name(path.name + ".tmp")
@@ -97,7 +123,11 @@ class Run:
         self.iteration = 0
         self.env_steps = 0
         self.wall_time = 0.0
-        self.pretrain_info: dict[str, float] = {}
+        self.eval_time = 0.0
+        self.algo_time = 0.0           # this run's own training loop (the curve's wall time adds the earlier phases)
+        self.bar = None
+        self._started = time.perf_counter()
+        self.pretrain_info: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ helpers
     def _tb(self):
@@ -109,16 +139,21 @@ class Run:
     def log(self, tag: str, value: float, step: int) -> None:
         self._tb().add_scalar(tag, value, step)
 
+    def _curve_row(self, phase: str, iteration: int, res: EvalResult) -> None:
+        self.curve.append({"phase": phase, "iteration": iteration, "env_steps": self.env_steps,
+                           "wall_time_s": round(self.wall_time, 4), "eval_return": res.mean_return,
+                           "success_rate": res.success_rate})
+        self.eval_time += res.wall_time_s
+
     def _evaluate(self, algo, final: bool = False) -> EvalResult:
         res = self.evaluator.run(algo.act)
-        row = {"iteration": self.iteration, "env_steps": self.env_steps, "wall_time_s": round(self.wall_time, 4),
-               "eval_return": res.mean_return, "success_rate": res.success_rate}
-        self.curve.append(row)
+        self._curve_row(algo.name, self.iteration, res)
         for k, v in res.metrics().items():
             self.log(f"eval/{k}", v, self.env_steps)
         self.log("eval/return_vs_time_ms", res.mean_return, int(1000 * self.wall_time))
         if final or self.cfg.eval.get("long_every_eval", False):
             long = self.evaluator.run(algo.act, seconds=float(self.cfg.eval.long_seconds))
+            self.eval_time += long.wall_time_s
             for k, v in long.metrics("_10s").items():
                 self.log(f"eval/{k}", v, self.env_steps)
             res.long = long  # type: ignore[attr-defined]
@@ -135,13 +170,14 @@ class Run:
             w = csv.DictWriter(f, fieldnames=CURVE_COLUMNS)
             w.writeheader()
             for row in self.curve:
-                w.writerow({k: row[k] for k in CURVE_COLUMNS})
+                w.writerow({k: row.get(k, "") for k in CURVE_COLUMNS})
         os.replace(tmp, path)
 
     def _checkpoint(self, algo) -> None:
         save_checkpoint(self.out / "checkpoint.pt", {
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
             "curve": self.curve, "algorithm": algo.state_dict(), "torch_rng": torch.get_rng_state(),
+            "eval_time": self.eval_time, "algo_time": self.algo_time,
             "pretrain": self.pretrain_info, "config": OmegaConf.to_container(self.cfg, resolve=True),
         })
 
@@ -152,8 +188,72 @@ class Run:
         g = torch.Generator(device=self.task.device).manual_seed(int(self.cfg.seed) + 2)
         res = pretrain_policy(self.policy, data_task, pc, generator=g, log=self.log,
                               progress=bool(self.cfg.progress))
-        self.pretrain_info = {"pretrain_initial_loss": res.initial_loss, "pretrain_final_loss": res.final_loss,
-                              "pretrain_dataset": res.dataset_size, "pretrain_time_s": res.collect_time_s + res.train_time_s}
+        self.pretrain_info.update({"pretrain_initial_loss": res.initial_loss, "pretrain_final_loss": res.final_loss,
+                                   "pretrain_dataset": res.dataset_size,
+                                   "pretrain_time_s": res.collect_time_s + res.train_time_s})
+
+    def _distill(self) -> None:
+        """Train (or load) the privileged state teacher, then DAgger it into the feature policy.
+
+        The teacher's samples and training time count towards this run's (the curve's first
+        rows after the untrained policy are the DAgger rounds, evaluated on the feature task)."""
+        from quadtorch.algorithms.distill import dagger
+
+        tc, dc = self.cfg.teacher, self.cfg.distill
+        info: dict[str, Any] = {}
+        self._curve_row("init", 0, self.evaluator.run(self.policy))      # the untrained feature policy
+        if tc.get("policy") is None:
+            t0 = time.perf_counter()
+            teacher_summary = Run(teacher_config(self.cfg), self.out / "teacher").train()
+            path = self.out / "teacher" / "policy.pt"
+            self.env_steps += int(teacher_summary["env_steps"])
+            self.wall_time += float(teacher_summary["wall_time_s"])
+            info.update({"teacher_eval_return": teacher_summary["final_eval_return"],
+                         "teacher_success_rate_10s": teacher_summary["success_rate_10s"],
+                         "teacher_env_steps": teacher_summary["env_steps"],
+                         "teacher_train_time_s": teacher_summary["wall_time_s"],
+                         "teacher_compile_time_s": teacher_summary["compile_time_s"],
+                         "teacher_time_s": round(time.perf_counter() - t0, 3)})
+        else:
+            path = Path(str(tc.policy))
+        opts = {} if dc.get("compile") is None else {"compile": bool(dc.compile)}
+        task = self.make_task(num_envs=int(dc.num_envs), grad="none", seed=int(self.cfg.seed) + 4, init=str(dc.init),
+                              **opts)
+        teacher = load_teacher(path, task.device, task.raw_state_observation(task.state).shape[1])
+        teacher_fn = lambda raw: teacher(raw.to(torch.float32)).to(task.dtype)  # noqa: E731
+
+        def on_round(rec) -> None:
+            self.env_steps += rec.env_steps
+            self.wall_time += rec.seconds
+            res = self.evaluator.run(self.policy)
+            self._curve_row("distill", rec.round + 1, res)
+            self._write_curve()
+            for k, v in res.metrics().items():
+                self.log(f"eval/{k}", v, self.env_steps)
+            self.log("distill/fit_loss", rec.fit_loss, self.env_steps)
+            self.log("distill/dataset", rec.dataset_size, self.env_steps)
+            if self.bar is not None:
+                self.bar.set_postfix({"eval": f"{res.mean_return:.2f}", "fit": f"{rec.fit_loss:.4f}"})
+                self.bar.update(1)
+
+        if bool(self.cfg.progress):
+            from tqdm.auto import tqdm
+            self.bar = tqdm(total=int(dc.rounds), desc="distill", dynamic_ncols=True)
+        g = torch.Generator(device=task.device).manual_seed(int(self.cfg.seed) + 5)
+        t1 = time.perf_counter()
+        history = dagger(task, self.policy, teacher_fn, int(dc.rounds), int(dc.epochs), int(dc.batch_size),
+                         float(dc.lr), generator=g, beta=float(dc.beta),
+                         max_fit_pairs=None if dc.get("max_fit_pairs") is None else int(dc.max_fit_pairs),
+                         lr_final=None if dc.get("lr_final") is None else float(dc.lr_final),
+                         on_round=on_round)
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+        info.update({"teacher_policy": str(path), "distill_rounds": len(history),
+                     "distill_pairs": history[-1].dataset_size, "distill_fit_loss": history[-1].fit_loss,
+                     "distill_env_steps": sum(h.env_steps for h in history),
+                     "distill_time_s": round(time.perf_counter() - t1, 3)})
+        self.pretrain_info.update(info)
 
     # ------------------------------------------------------------------ main loop
     def train(self) -> dict[str, Any]:
@@ -161,8 +261,11 @@ class Run:
         resume = None
         if cfg.resume is not None:
             resume = torch.load(str(cfg.resume), map_location=self.task.device, weights_only=False)
-        elif cfg.get("pretrain", {}).get("enabled", False):
-            self._pretrain()
+        else:
+            if cfg.get("pretrain", {}).get("enabled", False):
+                self._pretrain()
+            if cfg.get("teacher", {}).get("enabled", False):
+                self._distill()
         algo = build_algorithm(cfg, self.task, self.policy)
         t0 = time.perf_counter()
         algo.warmup()
@@ -173,7 +276,9 @@ class Run:
             self.iteration, self.env_steps, self.wall_time = resume["iteration"], resume["env_steps"], resume["wall_time"]
             self.curve = list(resume["curve"])
             self.pretrain_info = dict(resume.get("pretrain", {}))
-        else:
+            self.eval_time = float(resume.get("eval_time", 0.0))
+            self.algo_time = float(resume.get("algo_time", 0.0))
+        elif not self.curve:           # a distilled policy was evaluated after its last round
             self._evaluate(algo)
         n_iter = int(cfg.iterations)
         bar = None
@@ -193,6 +298,7 @@ class Run:
             m = algo.train_iteration(self.iteration)
             dt = time.perf_counter() - start
             self.wall_time += dt
+            self.algo_time += dt
             self.env_steps += int(m["env_steps"])
             self.iteration += 1
             sps = m["env_steps"] / dt
@@ -227,19 +333,32 @@ class Run:
                                       f"{long.seconds:.0f} s evaluation: return {long.mean_return:.2f}, "
                                       f"success {100 * long.success_rate:.0f}%"),
                     str(self.out / "trajectories_10s.png"))
+        throw = None
+        if cfg.eval.get("throw", False):
+            throw = self.evaluator.run(algo.act, seconds=float(cfg.eval.long_seconds), init="throw")
+            self.eval_time += throw.wall_time_s
+            save_figure(trajectory_figure(throw, self.task.goal.tolist(), self.task.dt,
+                                          f"{throw.seconds:.0f} s from throws: success {100 * throw.success_rate:.0f}%, "
+                                          f"crashes {100 * throw.crash_rate:.0f}%, stable after "
+                                          f"{throw.settle_time_quantile(0.5):.2f} s (median)"),
+                        str(self.out / "trajectories_throw.png"))
         summary = {
             "algo": cfg.algo.name, "obs": cfg.obs.type, "seed": int(cfg.seed), "num_envs": int(cfg.num_envs),
             "iterations": self.iteration, "env_steps": self.env_steps, "wall_time_s": round(self.wall_time, 3),
             "compile_time_s": round(compile_time, 3),
+            f"{cfg.algo.name}_time_s": round(self.algo_time, 3),
             "final_eval_return": res.mean_return, "success_rate": res.success_rate, "crash_rate": res.crash_rate,
             "final_position_error": res.final_position_error,
             "eval_return_10s": long.mean_return, "success_rate_10s": long.success_rate,
             "crash_rate_10s": long.crash_rate, "final_position_error_10s": long.final_position_error,
             "best_eval_return": max(r["eval_return"] for r in self.curve),
+            **({} if throw is None else throw.metrics("_throw")),
             **self.pretrain_info,
         }
         if cfg.export:
             summary["policy"] = export_policy(algo.policy, self.task, str(self.out / "policy.pt"))
+        summary["eval_time_s"] = round(self.eval_time, 3)
+        summary["total_time_s"] = round(time.perf_counter() - self._started, 3)   # this process, from Run()
         tmp = self.out / "summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2))
         os.replace(tmp, self.out / "summary.json")

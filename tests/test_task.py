@@ -215,6 +215,49 @@ def test_task_init_from_config():
     assert s.quad.v.std().item() == pytest.approx(2.0, rel=0.1)
 
 
+def test_init_mix_draws_each_episode_from_one_distribution():
+    task = make_task(1, grad="none", dtype=F64,
+                     task_overrides={"init": "mix", "init_mix": {"default": 0.25, "throw": 0.75}})
+    n = 8000
+    s = task.sample_initial(n=n)
+    speed = s.quad.v.norm(dim=-1)
+    # default: |v| ~ 0.1 chi(3) (below 0.6 with probability 1 - 1e-6); throw: 2 chi(3) (above 0.6 w.p. 0.99)
+    throw_share = (speed > 0.6).double().mean().item()
+    assert throw_share == pytest.approx(0.75 * 0.99, abs=0.02)
+    tilt_bound = 0.1 * math.pi
+    rpy = matrix_to_euler_zyx(s.quad.R)
+    calm = speed < 0.3
+    assert (rpy[calm, :2].abs() <= tilt_bound + 1e-9).float().mean() > 0.99   # default rows keep the default tilt
+    # all weight on one distribution is that distribution
+    only = make_task(1, grad="none", dtype=F64, task_overrides={"init": "mix", "init_mix": {"default": 1.0}})
+    assert only.sample_initial(n=n).quad.v.std().item() == pytest.approx(0.1, rel=0.05)
+
+
+def test_pure_distributions_keep_their_random_stream():
+    """Adding the mixture must not change what the default and throw draws were before it."""
+    task = make_task(1, grad="none", dtype=F64, seed=3)
+    task.seed(3)
+    u = torch.rand(6, 10, generator=torch.Generator().manual_seed(3), dtype=F64)
+    p = task.sample_initial(n=6, init="default").quad.p
+    lo, hi = task.box_low + 0.5, task.box_high - 0.5
+    torch.testing.assert_close(p, lo + (hi - lo) * u[:, 0:3])
+
+
+@pytest.mark.parametrize("mix,key", [({"default": -1.0}, "task.init_mix.default"), ({"drop": 1.0}, "task.init_mix.drop"),
+                                     ({"default": 0.0, "throw": 0.0}, "task.init_mix")])
+def test_init_mix_validation(mix, key):
+    with pytest.raises(ConfigError) as e:
+        make_task(1, grad="none", task_overrides={"init": "mix", "init_mix": mix})
+    assert e.value.key == key
+
+
+def test_auto_reset_draws_from_the_mix():
+    task = make_task(64, grad="none", task_overrides={"init": "mix", "init_mix": {"throw": 1.0}, "episode_steps": 1})
+    out = task.step(task.u_hover.expand(64, 4).clone())
+    assert out.truncated.any() or out.terminated.any()
+    assert task.state.quad.v.std().item() > 1.0             # every fresh episode is a throw
+
+
 def _rollout(task: HoverTask, steps: int, seed: int = 0) -> list[torch.Tensor]:
     gen = torch.Generator().manual_seed(seed)
     obs = [task.observe(task.state)]

@@ -96,7 +96,7 @@ def test_same_seed_same_run(tmp_path):
 def test_pretraining_lowers_regression_loss_and_transfers_trunk(tmp_path):
     from quadtorch.algorithms.pretrain import pretrain_policy
 
-    cfg = _cfg("obs=features", "pretrain.envs=16", "pretrain.steps=40", "pretrain.epochs=15",
+    cfg = _cfg("obs=features", "scale=paper", "num_envs=100", "pretrain.envs=16", "pretrain.steps=40", "pretrain.epochs=15",
                "pretrain.batch_size=128", "policy.hidden=[128,128]")
     task = make_task(cfg, num_envs=16, grad="none")
     run = Run(cfg, tmp_path)
@@ -115,7 +115,7 @@ def test_pretraining_lowers_regression_loss_and_transfers_trunk(tmp_path):
 
 
 def test_features_run_pretrains_then_trains(tmp_path):
-    cfg = _cfg("obs=features", "num_envs=8", "iterations=2", "eval.every=2", "pretrain.envs=8",
+    cfg = _cfg("obs=features", "scale=paper", "num_envs=8", "iterations=2", "eval.every=2", "pretrain.envs=8",
                "pretrain.steps=20", "pretrain.epochs=2", "pretrain.batch_size=64")
     s = Run(cfg, tmp_path).train()
     assert s["obs"] == "features" and s["pretrain_dataset"] == 160
@@ -135,10 +135,11 @@ def test_every_config_combination_composes(algo, obs, quad):
 
 
 def test_obs_specific_defaults():
-    assert list(load_config(["obs=features"]).policy.hidden) == [1024, 1024]
-    assert load_config(["obs=features"]).pretrain.enabled
-    assert load_config(["obs=features"]).algo.lr == pytest.approx(1e-3)
-    assert not load_config([]).pretrain.enabled
+    assert list(load_config(["obs=features", "scale=paper"]).policy.hidden) == [1024, 1024]
+    assert load_config(["obs=features", "scale=paper"]).pretrain.enabled
+    assert load_config(["obs=features", "scale=paper"]).algo.lr == pytest.approx(1e-3)
+    assert load_config(["obs=features"]).teacher.enabled
+    assert not load_config([]).pretrain.enabled and "teacher" not in load_config([])
 
 
 @pytest.mark.parametrize("override,key", [

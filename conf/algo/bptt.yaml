@@ -10,4 +10,7 @@ lr_final: 0.0           # learning rate at the end of the cosine
 betas: [0.9, 0.999]
 weight_decay: 0.0
 grad_clip: null         # max global gradient norm; null disables clipping
+boundary:               # auxiliary training cost dt * weight * sum relu(1 - d / margin)^2 of the distances d
+  weight: 0.0           # to the world box's faces (not in the evaluation return); 0 disables it
+  margin: 0.5           # m
 window: null            # BPTT window in policy steps; null = the training episode (task.episode_steps)

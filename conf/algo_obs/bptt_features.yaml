@@ -1,16 +1,48 @@
 # @package _global_
-# BPTT from visual features (paper: MLP 82-1024-1024-4, Adam 1e-3, state-representation pretraining).
+# BPTT from visual features at laptop scale (the default; the paper's recipe is scale=paper):
+#   1. teacher: state-based BPTT on the same vehicle, task and command delay (privileged: it sees
+#      position, attitude and velocity), its own run in <run dir>/teacher/;
+#   2. distill: DAgger of the teacher into the feature policy, which sees only the 82 feature
+#      values (5 frames of 7 features, last 3 actions);
+#   3. BPTT on features from the distilled policy (`iterations` below).
+# Training episodes come from a mix of the default and the throw distributions (task.init_mix).
+num_envs: 256
+iterations: 50
 policy:
-  hidden: [1024, 1024]
+  hidden: [256, 256]
   activation: relu
   out_init_scale: 0.01
 algo:
-  lr: 1.0e-3
+  lr: 1.0e-4
+  grad: simple
+task:
+  init: mix
 pretrain:
+  enabled: false
+teacher:
   enabled: true
-  envs: 100             # environments collecting the dataset in parallel
-  steps: 1000           # steps per environment: envs x steps pairs (100 x 1000 in the paper)
-  init: throw           # initial distribution of the dataset (automatic resets)
-  epochs: 500
+  policy: null              # an exported state policy (policy.pt) to distil instead of training one;
+                            # it must have been trained with this delay (obs.delay of the features)
+  config:                   # merged onto this run's config for the teacher's own run
+    obs:
+      type: state
+    num_envs: 100
+    iterations: 150
+    policy:
+      hidden: [512, 512]
+      activation: relu
+      out_init_scale: 0.01
+    algo:
+      lr: 1.0e-2
+      grad: lagged
+distill:
+  num_envs: 256             # environments flying each DAgger round (one training episode each)
+  init: mix                 # initial distribution of the DAgger episodes
+  compile: false            # torch.compile the DAgger task's step (null: follow `compile`)
+  rounds: 12
+  beta: 0.5                 # round r >= 1: the teacher flies an environment with probability beta^r
+  epochs: 8                 # fitting epochs after every round
+  max_fit_pairs: 153600     # each epoch over a random sample of at most this many aggregated pairs
   batch_size: 1024
   lr: 1.0e-3
+  lr_final: 1.0e-4          # cosine decay over the rounds

@@ -4,7 +4,11 @@ seed: 12345            # seed of the evaluation set (independent of the training
 init: default          # initial distribution of the evaluation set
 seconds: 3.0           # main evaluation episode (the paper's reward targets refer to it)
 long_seconds: 10.0     # long evaluation episode (success rate reported as success_rate_10s)
+compile: false         # torch.compile the evaluation task's step (null: follow `compile`); off because for the
+                       # few evaluations of a run a fresh compile costs more than it saves (docs/benchmarks.md)
 every: 10              # evaluate every N training iterations (and at the end)
+throw: true           # at the end, also fly long_seconds from the throw distribution (the paper's
+                      # real-world test): *_throw in summary.json, trajectories_throw.png
 long_every_eval: false # also run the long evaluation at every evaluation (else only at the end)
 plot_envs: 16          # trajectories drawn in the plots
 success:               # success: no crash and, at the end of the episode, all of

@@ -9,7 +9,7 @@ rounds: 6
 epochs: 20                 # epochs over the aggregated dataset after every round
 batch_size: 1024
 lr: 1.0e-3
-extra: ["policy.hidden=[256,256]", "compile=false"]   # overrides of the feature task and the student
+extra: ["policy.hidden=[256,256]", "compile=false", "task.init=default"]   # overrides of the feature task and the student
 out: results/feature_probe
 hydra:
   run:

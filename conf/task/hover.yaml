@@ -11,7 +11,10 @@ randomization:
 box_low: [-5.0, -5.0, 0.0]
 box_high: [5.0, 5.0, 3.0]
 goal: [0.0, 0.0, 1.0]
-init: default            # initial distribution of training episodes: default | throw
+init: default            # initial distribution of training episodes: default | throw | mix
+init_mix:                # init: mix draws each episode from one distribution with these weights
+  default: 0.5
+  throw: 0.5
 init_distributions:
   default:
     margin: 0.5          # p ~ U(box shrunk by margin)

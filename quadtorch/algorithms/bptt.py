@@ -73,14 +73,27 @@ class BPTT:
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ConfigError("algo.grad_clip", f"must be positive or null, got {self.grad_clip}")
         self.optimizer, self.scheduler = make_optimizer(policy.parameters(), a)
+        # auxiliary training cost near the world box's faces: the crash cost itself carries no
+        # gradient, so without it BPTT never learns to brake before the ground (throws)
+        b = a.get("boundary") or {}
+        self.boundary_weight = float(b.get("weight", 0.0))
+        self.boundary_margin = float(b.get("margin", 0.0))
+        if self.boundary_weight < 0 or (self.boundary_weight > 0 and not self.boundary_margin > 0):
+            raise ConfigError("algo.boundary", f"weight must be >= 0 and margin > 0, got {dict(b)}")
         self._started = False
 
     # ------------------------------------------------------------------
     def act(self, obs: Tensor) -> Tensor:
         return self.policy(obs)
 
+    def boundary_cost(self, p: Tensor) -> Tensor:
+        """``dt * weight * sum_faces relu(1 - d / margin)^2`` of the distances ``d`` to the box faces."""
+        task = self.task
+        d = torch.cat((p - task.box_low, task.box_high - p), dim=-1)
+        return task.dt * self.boundary_weight * (torch.relu(1.0 - d / self.boundary_margin) ** 2).sum(-1)
+
     def rollout(self, steps: int | None = None) -> Tensor:
-        """Differentiable returns ``[N]`` of one window."""
+        """Differentiable returns ``[N]`` of one window (the auxiliary boundary cost included)."""
         task = self.task
         steps = self.window if steps is None else steps
         if self.window >= task.episode_steps or not self._started:
@@ -93,7 +106,10 @@ class BPTT:
         alive = torch.ones(task.num_envs, dtype=torch.bool, device=task.device)
         for _ in range(steps):
             out = task.step(self.policy(obs), auto_reset=True)
-            ret = ret + torch.where(alive, out.reward, torch.zeros_like(out.reward))
+            r = out.reward
+            if self.boundary_weight > 0:
+                r = r - self.boundary_cost(out.next_quad.p)
+            ret = ret + torch.where(alive, r, torch.zeros_like(r))
             alive = alive & ~(out.terminated | out.truncated)
             obs = out.obs
         return ret

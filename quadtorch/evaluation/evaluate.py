@@ -27,7 +27,18 @@ class EvalResult:
     positions: Tensor = field(repr=False)      # [T + 1, n_plot, 3]
     position_error: Tensor = field(repr=False)  # [T + 1, N] |p - goal|, frozen at a crash
     crashed: Tensor = field(repr=False)        # [N] bool
+    settle_time: Tensor = field(repr=False, default=None)  # [N] s until stable to the end (inf: never)
     wall_time_s: float = 0.0
+
+    @property
+    def settled_rate(self) -> float:
+        """Share of episodes that end within the position and speed tolerances and stay there."""
+        return float(torch.isfinite(self.settle_time).float().mean())
+
+    def settle_time_quantile(self, q: float) -> float:
+        """Quantile ``q`` of the time to stable over the settled episodes (nan when none settled)."""
+        ok = self.settle_time[torch.isfinite(self.settle_time)]
+        return float(torch.quantile(ok.double(), q)) if ok.numel() else float("nan")
 
     def metrics(self, suffix: str = "") -> dict[str, float]:
         return {
@@ -35,7 +46,23 @@ class EvalResult:
             f"success_rate{suffix}": self.success_rate,
             f"crash_rate{suffix}": self.crash_rate,
             f"final_position_error{suffix}": self.final_position_error,
+            f"settled_rate{suffix}": self.settled_rate,
+            f"settle_time_median_s{suffix}": self.settle_time_quantile(0.5),
+            f"settle_time_p90_s{suffix}": self.settle_time_quantile(0.9),
         }
+
+
+def settle_times(position_error: Tensor, speed: Tensor, crashed: Tensor, position_tol: float, velocity_tol: float,
+                 dt: float) -> Tensor:
+    """Time ``[N]`` from which position error and speed (``[T + 1, N]``, one row per policy step)
+    stay below the tolerances until the end; ``inf`` for crashed episodes and those that never do."""
+    unstable = (position_error >= position_tol) | (speed >= velocity_tol)
+    unstable[-1] |= crashed
+    T = position_error.shape[0] - 1
+    steps = torch.arange(T + 1, device=position_error.device).unsqueeze(1)
+    last_bad = torch.where(unstable, steps, torch.full_like(steps, -1)).amax(dim=0)
+    return torch.where(last_bad < T, (last_bad + 1).to(position_error.dtype) * dt,
+                       torch.full_like(position_error[0], float("inf")))
 
 
 class Evaluator:
@@ -44,7 +71,9 @@ class Evaluator:
     The return is the SPEC's: the sum of per-step rewards ``dt r_t`` until the episode ends, a crash
     adding its step cost times the time left. Success (no crash, and at the end of the episode
     position error, speed and tilt below the configured tolerances) is defined in
-    ``conf/eval/default.yaml``.
+    ``conf/eval/default.yaml``. The time to stable of an episode is the time from which position
+    error and speed stay below those tolerances until its end (``inf`` if they never do);
+    ``eval.init=throw`` measures recovery from the throw distribution.
     """
 
     def __init__(self, eval_cfg: Mapping[str, Any], make_task: Callable[..., HoverTask]):
@@ -68,20 +97,37 @@ class Evaluator:
     def task(self, seconds: float) -> HoverTask:
         """The evaluation task (one for every episode length: its length is a tensor, no recompile)."""
         if self._task is None:
-            self._task = self._make_task(num_envs=self.num_envs, grad="none", seed=int(self.cfg["seed"]))
-            self._initial = self._task.sample_initial(init=self.cfg["init"])
+            opts = {} if self.cfg.get("compile") is None else {"compile": bool(self.cfg["compile"])}
+            self._task = self._make_task(num_envs=self.num_envs, grad="none", seed=int(self.cfg["seed"]), **opts)
+            self._initial = {}
         steps = int(round(seconds / self._task.dt))
         if steps < 1:
             raise ConfigError("eval.seconds", f"must be at least one policy step, got {seconds}")
         self._task.episode_steps = steps
         return self._task
 
+    def initial_states(self, init: str):
+        """The fixed initial states of distribution ``init``: each drawn once, from its own seed
+        (``eval.seed``, plus the distribution's index for the others), so every set is the same
+        whatever was evaluated before."""
+        from quadtorch.tasks.hover import DISTRIBUTIONS
+        if init not in DISTRIBUTIONS:
+            raise ConfigError("eval.init", f"must be one of {DISTRIBUTIONS}, got {init!r}")
+        if init not in self._initial:
+            task = self._task
+            task.seed(int(self.cfg["seed"]) + DISTRIBUTIONS.index(init))
+            task._draw_noise(task.num_envs, "default")   # the draw of the task's first reset, as ever since
+            self._initial[init] = task.sample_initial(init=init)
+        return self._initial[init]
+
     @torch.no_grad()
-    def run(self, policy: Policy, seconds: float | None = None) -> EvalResult:
+    def run(self, policy: Policy, seconds: float | None = None, init: str | None = None) -> EvalResult:
+        """Fly ``policy`` for ``seconds`` (``eval.seconds``) from the fixed initial states of ``init``
+        (``eval.init``)."""
         start = time.perf_counter()
         seconds = float(self.cfg["seconds"] if seconds is None else seconds)
         task = self.task(seconds)
-        task.reset(state=self._initial)
+        task.reset(state=self.initial_states(str(self.cfg["init"] if init is None else init)))
         n, T = task.num_envs, task.episode_steps
         obs = task.observe(task.state)
         alive = torch.ones(n, dtype=torch.bool, device=task.device)
@@ -89,6 +135,7 @@ class Evaluator:
         k = min(self.plot_envs, n)
         positions = [task.state.quad.p[:k].clone()]
         err = [(task.state.quad.p - task.goal).norm(dim=-1)]
+        speed = [task.state.quad.v.norm(dim=-1)]
         for _ in range(T):
             out = task.step(policy(obs), auto_reset=False)
             ret = ret + torch.where(alive, out.reward, torch.zeros_like(out.reward))
@@ -96,10 +143,12 @@ class Evaluator:
             obs = out.obs
             positions.append(torch.where(alive[:k, None], out.next_quad.p[:k], positions[-1]))
             err.append(torch.where(alive, (out.next_quad.p - task.goal).norm(dim=-1), err[-1]))
+            speed.append(torch.where(alive, out.next_quad.v.norm(dim=-1), speed[-1]))
         q = task.state.quad
         success = alive & ((q.p - task.goal).norm(dim=-1) < self.position_tol) & \
             (q.v.norm(dim=-1) < self.velocity_tol) & (q.R[:, 2, 2] > self.cos_tilt_tol)
         err_t = torch.stack(err)
+        settle = settle_times(err_t, torch.stack(speed), ~alive, self.position_tol, self.velocity_tol, task.dt)
         return EvalResult(
             mean_return=float(ret.mean()),
             success_rate=float(success.float().mean()),
@@ -109,5 +158,6 @@ class Evaluator:
             positions=torch.stack(positions).cpu(),
             position_error=err_t.cpu(),
             crashed=(~alive).cpu(),
+            settle_time=settle.cpu(),
             wall_time_s=time.perf_counter() - start,
         )

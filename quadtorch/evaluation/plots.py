@@ -19,10 +19,12 @@ def trajectory_figure(result: EvalResult, goal: Sequence[float], dt: float, titl
     crashed = result.crashed.numpy()
     k = pos.shape[1]
     t = np.arange(err.shape[0]) * dt
-    fig = plt.figure(figsize=(15, 4.6))
-    ax3 = fig.add_subplot(1, 3, 1, projection="3d")
-    ax2 = fig.add_subplot(1, 3, 2)
-    ax1 = fig.add_subplot(1, 3, 3)
+    settle = None if result.settle_time is None else result.settle_time.numpy()
+    cols = 3 if settle is None else 4
+    fig = plt.figure(figsize=(5 * cols, 4.6))
+    ax3 = fig.add_subplot(1, cols, 1, projection="3d")
+    ax2 = fig.add_subplot(1, cols, 2)
+    ax1 = fig.add_subplot(1, cols, 3)
     for i in range(k):
         color = "tab:red" if crashed[i] else "tab:blue"
         ax3.plot(pos[:, i, 0], pos[:, i, 1], pos[:, i, 2], color=color, lw=0.8, alpha=0.8)
@@ -41,6 +43,15 @@ def trajectory_figure(result: EvalResult, goal: Sequence[float], dt: float, titl
     ax1.set_yscale("log"); ax1.set_xlabel("time [s]"); ax1.set_ylabel("|p - p_des| [m]")
     ax1.set_title(f"position error, {err.shape[1]} episodes")
     ax1.legend(loc="upper right")
+    if settle is not None:
+        ax4 = fig.add_subplot(1, cols, 4)
+        ts = np.sort(settle)
+        ax4.step(np.concatenate(([0.0], ts[np.isfinite(ts)])),
+                 np.arange(np.isfinite(ts).sum() + 1) / len(ts), where="post", color="k")
+        ax4.set_xlim(0, t[-1]); ax4.set_ylim(0, 1)
+        ax4.set_xlabel("time [s]"); ax4.set_ylabel("share of episodes stable from then on")
+        ax4.set_title(f"time to stable ({100 * np.isfinite(ts).mean():.0f}% settle)")
+        ax4.grid(alpha=0.3)
     fig.suptitle(title or f"evaluation: return {result.mean_return:.2f}, success {100 * result.success_rate:.0f}%, "
                           f"crashes {100 * result.crash_rate:.0f}%")
     fig.tight_layout()

@@ -24,9 +24,10 @@ from quadtorch.utils.rotations import euler_zyx_to_matrix
 
 OBS_MODES = ("state", "features")
 FEATURE_HISTORIES = ("frames", "differences")
-INIT_MODES = ("default", "throw")
-# random numbers per environment and reset: p (3), yaw/pitch/roll (3), thrust (1), drag (3) uniform;
-# v (3), omega (3) normal
+DISTRIBUTIONS = ("default", "throw")
+INIT_MODES = DISTRIBUTIONS + ("mix",)   # mix: each episode from one distribution, drawn by task.init_mix
+# random numbers per environment and reset: p (3), yaw/pitch/roll (3), thrust (1), drag (3) uniform
+# (+ 1 that picks the distribution of a mix); v (3), omega (3) normal
 _N_UNIFORM = 10
 _N_NORMAL = 6
 
@@ -68,6 +69,47 @@ class InitDistribution:
                 raise ConfigError(f"{prefix}.{key}", f"must be a non-negative number, got {v!r}")
             vals[key] = float(v)
         return cls(**vals)
+
+    def parameters(self, uniform: Tensor) -> tuple[float, float, float, float]:
+        return self.margin, self.tilt_scale, self.vel_std, self.omega_std
+
+
+class InitMixture:
+    """Each episode from one of the named distributions, with the weights of ``task.init_mix``
+    (``{default: 0.5, throw: 0.5}``); the extra uniform column of the reset noise picks it."""
+
+    def __init__(self, weights: dict[str, float], dists: Mapping[str, InitDistribution],
+                 device: torch.device, dtype: torch.dtype):
+        self.weights = dict(weights)
+        names = [k for k, w in weights.items() if w > 0]
+        total = sum(weights.values())
+        cum = torch.tensor([sum(weights[k] for k in names[:i + 1]) / total for i in range(len(names))],
+                           device=device, dtype=dtype)
+        self._edges = cum[:-1]                         # component i covers (edge_{i-1}, edge_i]
+        self._table = torch.tensor([[dists[k].margin, dists[k].tilt_scale, dists[k].vel_std, dists[k].omega_std]
+                                    for k in names], device=device, dtype=dtype)
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any] | None, dists: Mapping[str, InitDistribution],
+                    device: torch.device, dtype: torch.dtype) -> "InitMixture":
+        if cfg is None:
+            raise ConfigError("task.init_mix", "missing (weights of the initial distributions for task.init=mix)")
+        weights = {}
+        for name, w in dict(cfg).items():
+            if name not in dists:
+                raise ConfigError(f"task.init_mix.{name}", f"not an initial distribution; one of {tuple(dists)}")
+            if not isinstance(w, (int, float)) or isinstance(w, bool) or w < 0:
+                raise ConfigError(f"task.init_mix.{name}", f"must be a non-negative weight, got {w!r}")
+            weights[name] = float(w)
+        if not sum(weights.values()) > 0:
+            raise ConfigError("task.init_mix", f"needs a positive weight, got {weights}")
+        return cls(weights, dists, device, dtype)
+
+    def parameters(self, uniform: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Per-environment ``(margin [N, 1], tilt [N], vel_std [N, 1], omega_std [N, 1])``."""
+        idx = (uniform[:, 10:11] > self._edges).sum(-1)
+        par = self._table[idx]
+        return par[:, 0:1], par[:, 1], par[:, 2:3], par[:, 3:4]
 
 
 def _floats(cfg: Mapping[str, Any], key: str, length: int, prefix: str = "task") -> list[float]:
@@ -146,13 +188,15 @@ class HoverTask:
         if init not in INIT_MODES:
             raise ConfigError("task.init", f"must be one of {INIT_MODES}, got {init!r}")
         self.init = init
-        self.init_distributions = {
+        self.init_distributions: dict[str, Any] = {
             name: InitDistribution.from_config(task_cfg["init_distributions"][name], f"task.init_distributions.{name}")
-            for name in INIT_MODES
+            for name in DISTRIBUTIONS
         }
         for name, dist in self.init_distributions.items():
             if not bool((self.box_high - self.box_low > 2 * dist.margin).all()):
                 raise ConfigError(f"task.init_distributions.{name}.margin", "leaves no room inside the world box")
+        self.init_distributions["mix"] = InitMixture.from_config(task_cfg.get("init_mix"), self.init_distributions,
+                                                                 device=self.device, dtype=dtype)
         self.reward_fn = HoverReward.from_config(task_cfg["reward"])
         self.check_finite = bool(task_cfg.get("check_finite", True))
 
@@ -233,24 +277,26 @@ class HoverTask:
         return self.params.hover_motor_speed
 
     # ------------------------------------------------------------------ reset
-    def _draw_noise(self, n: int) -> tuple[Tensor, Tensor]:
-        u = torch.rand(n, _N_UNIFORM, generator=self.generator, device=self.device, dtype=self.dtype)
+    def _draw_noise(self, n: int, init: str) -> tuple[Tensor, Tensor]:
+        width = _N_UNIFORM + (1 if init == "mix" else 0)   # the pure distributions keep their random stream
+        u = torch.rand(n, width, generator=self.generator, device=self.device, dtype=self.dtype)
         g = torch.randn(n, _N_NORMAL, generator=self.generator, device=self.device, dtype=self.dtype)
         return u, g
 
-    def _reset_from_noise(self, uniform: Tensor, normal: Tensor, dist: InitDistribution) -> TaskState:
-        """Initial states from uniform ``[N, 10]`` and normal ``[N, 6]`` noise."""
+    def _reset_from_noise(self, uniform: Tensor, normal: Tensor, dist: "InitDistribution | InitMixture") -> TaskState:
+        """Initial states from uniform ``[N, 10]`` (``[N, 11]`` for a mixture) and normal ``[N, 6]`` noise."""
         n = uniform.shape[0]
         t = dict(device=self.device, dtype=self.dtype)
-        lo = self.box_low + dist.margin
-        hi = self.box_high - dist.margin
+        margin, tilt, vel_std, omega_std = dist.parameters(uniform)
+        lo = self.box_low + margin
+        hi = self.box_high - margin
         p = lo + (hi - lo) * uniform[:, 0:3]
         yaw = math.pi * (2.0 * uniform[:, 3] - 1.0)
-        pitch = dist.tilt_scale * math.pi * (2.0 * uniform[:, 4] - 1.0)
-        roll = dist.tilt_scale * math.pi * (2.0 * uniform[:, 5] - 1.0)
+        pitch = tilt * math.pi * (2.0 * uniform[:, 4] - 1.0)
+        roll = tilt * math.pi * (2.0 * uniform[:, 5] - 1.0)
         R = euler_zyx_to_matrix(yaw, pitch, roll)
-        v = dist.vel_std * normal[:, 0:3]
-        omega = dist.omega_std * normal[:, 3:6]
+        v = vel_std * normal[:, 0:3]
+        omega = omega_std * normal[:, 3:6]
         if self.randomize:
             tlo, thi = self.thrust_range
             dlo, dhi = self.drag_range
@@ -280,7 +326,7 @@ class HoverTask:
         init = self.init if init is None else init
         if init not in INIT_MODES:
             raise ConfigError("init", f"must be one of {INIT_MODES}, got {init!r}")
-        uniform, normal = self._draw_noise(self.num_envs if n is None else n)
+        uniform, normal = self._draw_noise(self.num_envs if n is None else n, init)
         return self._sample_fn(uniform, normal, self.init_distributions[init])
 
     def state_from(self, p: Tensor, R: Tensor, v: Tensor | None = None, omega: Tensor | None = None) -> TaskState:
@@ -461,7 +507,7 @@ class HoverTask:
             raise NonFiniteError(f"action: NaN or Inf in environments {bad[:10]}")
         if self.grad == "none":
             action = action.detach()          # grad="none": no graph at all, not even through the action terms
-        noise = self._draw_noise(self.num_envs) if auto_reset else None
+        noise = self._draw_noise(self.num_envs, self.init) if auto_reset else None
         nxt, obs, reward, terminated, truncated, quad = self._step_fn(self.state, action, noise)
         self.state = nxt
         return StepOutput(obs, reward, terminated, truncated, quad)

@@ -1,0 +1,141 @@
+"""The feature trainer (privileged teacher -> DAgger -> BPTT on features), the throw evaluation and
+the exported feature policy flown from its input contract."""
+from __future__ import annotations
+
+import math
+from functools import partial
+
+import pytest
+import torch
+
+from quadtorch.config import load_config, make_task
+from quadtorch.errors import ConfigError
+from quadtorch.evaluation import Evaluator
+from quadtorch.evaluation.evaluate import settle_times
+from quadtorch.training import Run, teacher_config
+
+# small, eager, fast (see test_training.FAST)
+FAST = ["compile=false", "progress=false", "eval.num_envs=16", "threads=2", "task.sim_dt=0.005",
+        "eval.long_seconds=3.0"]
+TINY = ["algo=bptt", "obs=features", "num_envs=8", "iterations=2", "eval.every=1", "policy.hidden=[32,32]",
+        "teacher.config.num_envs=8", "teacher.config.iterations=3", "teacher.config.policy.hidden=[32,32]",
+        "distill.num_envs=8", "distill.rounds=2", "distill.epochs=2", "distill.batch_size=64"]
+
+
+def _cfg(*overrides: str):
+    return load_config(FAST + TINY + list(overrides))
+
+
+def test_feature_default_is_the_teacher_student_recipe_and_paper_is_one_switch():
+    cfg = load_config(["algo=bptt", "obs=features"])
+    assert cfg.teacher.enabled and not cfg.pretrain.enabled and cfg.task.init == "mix"
+    paper = load_config(["algo=bptt", "obs=features", "scale=paper"])
+    assert not paper.teacher.enabled and paper.pretrain.enabled
+    assert list(paper.policy.hidden) == [1024, 1024] and paper.num_envs == 1000 and paper.iterations == 2000
+    assert paper.pretrain.envs * paper.pretrain.steps == 100_000 and paper.pretrain.epochs == 500
+    assert load_config(["scale=paper"]).num_envs == 1000
+
+
+def test_teacher_config_is_the_run_on_the_state_with_the_feature_delay():
+    cfg = load_config(["algo=bptt", "obs=features", "quadrotor=heavy", "seed=5"])
+    t = teacher_config(cfg)
+    assert t.obs.type == "state" and t.obs.delay == pytest.approx(cfg.obs.delay) == pytest.approx(0.05)
+    assert t.quadrotor.mass == cfg.quadrotor.mass and t.seed == 5
+    assert list(t.policy.hidden) == list(cfg.teacher.config.policy.hidden)
+    assert t.algo.grad == cfg.teacher.config.algo.grad and t.num_envs == cfg.teacher.config.num_envs
+    assert t.algo.lr_decay_iterations == t.iterations         # the interpolation follows the teacher's budget
+    assert not t.teacher.enabled and not t.pretrain.enabled and t.export
+
+
+def test_feature_run_end_to_end(tmp_path):
+    s = Run(_cfg(), tmp_path).train()
+    rows = (tmp_path / "curve.csv").read_text().splitlines()
+    phases = [r.split(",")[0] for r in rows[1:]]
+    assert phases == ["init", "distill", "distill", "bptt", "bptt"]
+    steps = [int(r.split(",")[2]) for r in rows[1:]]
+    assert steps[0] == 0 and steps[1] == 3 * 8 * 150 + 8 * 150      # the teacher's samples count
+    assert steps == sorted(steps) and s["env_steps"] == steps[-1]
+    for key in ("teacher_eval_return", "teacher_time_s", "distill_time_s", "distill_pairs", "bptt_time_s",
+                "eval_time_s", "compile_time_s", "total_time_s", "success_rate_throw", "crash_rate_throw",
+                "settle_time_median_s_throw"):
+        assert key in s, key
+    assert s["distill_pairs"] == 2 * 8 * 150
+    for name in ("teacher/policy.pt", "teacher/summary.json", "policy.pt", "trajectories_throw.png", "checkpoint.pt"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    exported = torch.jit.load(str(tmp_path / "policy.pt"))
+    assert exported.obs_scale.numel() == 82                          # only the paper's feature observation
+
+
+def test_distilled_policy_flies_like_the_trained_one_from_the_contract(tmp_path):
+    """The exported file, fed observations assembled from its docstring alone (not the task's
+    observation code), flies exactly as the trained policy does in the project's evaluation."""
+    from quadtorch.evaluation.contract import fly_exported
+
+    cfg = _cfg()
+    run = Run(cfg, tmp_path)
+    run.train()
+    exported = torch.jit.load(str(tmp_path / "policy.pt"))
+    ev = Evaluator(cfg.eval, partial(make_task, cfg))
+    res = ev.run(run.policy, seconds=1.0, init="throw")
+    task = make_task(cfg, num_envs=int(cfg.eval.num_envs), grad="none")
+    flown = fly_exported(exported, task, "features", ev.initial_states("throw"), 50)
+    torch.testing.assert_close(flown["return"].mean(), torch.tensor(res.mean_return), rtol=1e-4, atol=1e-4)
+    assert torch.equal(flown["crashed"], res.crashed)
+
+
+def test_teacher_policy_can_be_given_and_must_be_a_state_policy(tmp_path):
+    state = Run(load_config(FAST + ["num_envs=8", "iterations=1", "eval.every=1", "policy.hidden=[32,32]"]),
+                tmp_path / "state")
+    state.train()
+    s = Run(_cfg(f"teacher.policy={tmp_path / 'state' / 'policy.pt'}"), tmp_path / "given").train()
+    assert "teacher_time_s" not in s and s["distill_rounds"] == 2
+    assert not (tmp_path / "given" / "teacher").exists()
+    feat = Run(_cfg(), tmp_path / "feat")
+    feat.train()
+    with pytest.raises(ConfigError) as e:
+        Run(_cfg(f"teacher.policy={tmp_path / 'feat' / 'policy.pt'}"), tmp_path / "bad").train()
+    assert e.value.key == "teacher.policy" and "82" in str(e.value)
+
+
+def test_settle_times():
+    T, dt = 4, 0.5
+    err = torch.tensor([[1.0, 1.0, 0.1, 0.1],
+                        [0.5, 0.1, 0.1, 0.1],
+                        [0.1, 0.1, 0.5, 0.1],
+                        [0.1, 0.1, 0.1, 0.1],
+                        [0.1, 0.1, 0.1, 0.1]])
+    speed = torch.zeros(T + 1, 4)
+    speed[4, 3] = 1.0                                                # too fast at the very end: never stable
+    crashed = torch.tensor([False, False, False, False])
+    st = settle_times(err, speed, crashed, 0.3, 0.2, dt)
+    assert st.tolist() == [1.0, 0.5, 1.5, math.inf]
+    assert settle_times(err, torch.zeros(T + 1, 4), torch.tensor([True, False, False, False]), 0.3, 0.2, dt)[0] == math.inf
+
+
+def test_throw_evaluation_sets_are_fixed_and_distinct():
+    cfg = load_config(FAST)
+    ev = Evaluator(cfg.eval, partial(make_task, cfg))
+    ev.task(3.0)
+    d, t = ev.initial_states("default"), ev.initial_states("throw")
+    assert t.quad.v.std() > 5 * d.quad.v.std()
+    again = Evaluator(cfg.eval, partial(make_task, cfg))
+    again.task(3.0)
+    assert torch.equal(again.initial_states("throw").quad.p, t.quad.p)   # the order of requests does not matter
+    assert torch.equal(again.initial_states("default").quad.p, d.quad.p)
+    with pytest.raises(ConfigError):
+        ev.initial_states("mix")
+
+
+def test_evaluate_cli_from_throws_and_the_exported_contract(tmp_path):
+    from quadtorch import evaluate
+
+    Run(load_config(FAST + ["num_envs=8", "iterations=1", "eval.every=1", "policy.hidden=[32,32]"]), tmp_path).train()
+    report = evaluate.main([f"checkpoint={tmp_path / 'checkpoint.pt'}", "eval.init=throw", "eval.num_envs=8",
+                            "eval.long_seconds=2.0", f"out={tmp_path / 'throw'}"])
+    assert {"success_rate", "crash_rate", "settled_rate", "settle_time_median_s"} <= set(report["2s"])
+    assert (tmp_path / "throw" / "trajectories_2s.png").stat().st_size > 0
+    flown = evaluate.main([f"policy={tmp_path / 'policy.pt'}", "eval.num_envs=8", "eval.long_seconds=2.0",
+                           "task.sim_dt=0.005"])
+    assert flown["observation"] == "state" and 0.0 <= flown["2s"]["success_rate"] <= 1.0
+    with pytest.raises(SystemExit):
+        evaluate.main([f"policy={tmp_path / 'checkpoint.pt'}"])
