@@ -15,7 +15,9 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from quadtorch.errors import ConfigError
-from quadtorch.training import Run
+from quadtorch.training import Run, register_resolvers
+
+register_resolvers()          # before Hydra composes: the run folder's name uses ${run_id:}
 
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")

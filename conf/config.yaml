@@ -28,9 +28,11 @@ progress: true         # progress bar
 
 hydra:
   run:
-    dir: outputs/${algo.name}_${obs.type}/${now:%Y-%m-%d_%H-%M-%S}
+    # run_id: process id and a random token, so that runs started in the same second (a shell
+    # loop, a cluster array) never share a folder
+    dir: outputs/${algo.name}_${obs.type}/${now:%Y-%m-%d_%H-%M-%S}_${run_id:}
   sweep:
-    dir: multirun/${algo.name}_${obs.type}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: multirun/${algo.name}_${obs.type}/${now:%Y-%m-%d_%H-%M-%S}_${run_id:}
     subdir: ${hydra.job.num}_seed${seed}
   job:
     chdir: false

@@ -31,6 +31,9 @@ def load_config(overrides: Iterable[str] = (), config_name: str = "config") -> D
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
+    from quadtorch.training import register_resolvers
+    register_resolvers()
+
     gh = GlobalHydra.instance()
     if gh.is_initialized():
         return compose(config_name=config_name, overrides=list(overrides))

@@ -96,6 +96,60 @@ def load_teacher(path: str | Path, device: torch.device, state_dim: int):
     return teacher
 
 
+def register_resolvers() -> None:
+    """``${run_id:}``: this process's id and a random token (one value per process)."""
+    if not OmegaConf.has_resolver("run_id"):
+        token = f"{os.getpid()}-{os.urandom(2).hex()}"
+        OmegaConf.register_new_resolver("run_id", lambda: token)
+
+
+class RunLock:
+    """``<run dir>/.lock``, created exclusively: a second run that would write into the same folder
+    is refused instead of mixing its files with the first one's. A lock left by a process of this
+    machine that no longer exists (a killed run) is taken over."""
+
+    def __init__(self, folder: Path):
+        import socket
+        self.path = folder / ".lock"
+        self.me = f"{socket.gethostname()} {os.getpid()}"
+        while True:
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                if self._stale():
+                    self.path.unlink(missing_ok=True)
+                    continue
+                owner = self.path.read_text().strip() if self.path.exists() else "?"
+                raise ConfigError("hydra.run.dir", f"{str(folder)!r} is in use by another run ({owner}); give this "
+                                                   f"run its own folder (or delete {self.path} if that run is gone)")
+            with os.fdopen(fd, "w") as f:
+                f.write(self.me)
+            return
+
+    def _stale(self) -> bool:
+        import socket
+        try:
+            host, pid = self.path.read_text().split()
+        except (OSError, ValueError):
+            return False
+        if host != socket.gethostname():
+            return False                           # another machine's run: cannot tell, refuse
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            return True
+        except (PermissionError, ValueError):
+            return False
+        return False
+
+    def release(self) -> None:
+        try:
+            if self.path.read_text().strip() == self.me:
+                self.path.unlink()
+        except OSError:
+            pass
+
+
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """Write ``payload`` atomically (temporary file in the same folder, then rename)."""
     tmp = path.with_name(path.name + ".tmp")
@@ -257,6 +311,13 @@ class Run:
 
     # ------------------------------------------------------------------ main loop
     def train(self) -> dict[str, Any]:
+        lock = RunLock(self.out)
+        try:
+            return self._train()
+        finally:
+            lock.release()
+
+    def _train(self) -> dict[str, Any]:
         cfg = self.cfg
         resume = None
         if cfg.resume is not None:

@@ -199,3 +199,36 @@ def test_exported_feature_policy_applies_the_history_mix(tmp_path, history):
         expected = task.clip_action(policy(task.observe(task.state)))
         got = exported(task.raw_observation(task.state))
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_a_run_folder_has_one_owner(tmp_path):
+    """Two runs in one folder would overwrite each other's summary, curve and checkpoint: the second
+    is refused, naming the folder; a lock left by a process that no longer exists is taken over."""
+    import os
+    import socket
+
+    from quadtorch.training import RunLock
+
+    first = RunLock(tmp_path)
+    with pytest.raises(ConfigError) as e:
+        Run(_cfg("num_envs=4", "iterations=1"), tmp_path).train()
+    assert e.value.key == "hydra.run.dir" and str(tmp_path) in str(e.value)
+    first.release()
+    assert not (tmp_path / ".lock").exists()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (tmp_path / ".lock").write_text(f"{socket.gethostname()} {int(dead.stdout)}")   # a killed run's lock
+    Run(_cfg("num_envs=4", "iterations=1", "eval.every=1", "export=false"), tmp_path).train()
+    assert not (tmp_path / ".lock").exists()
+    (tmp_path / ".lock").write_text(f"{socket.gethostname()} {os.getpid()}")        # a live one
+    with pytest.raises(ConfigError):
+        RunLock(tmp_path)
+
+
+def test_runs_started_in_the_same_second_get_their_own_folders():
+    """The run folder's name ends with ${run_id:}: process id and a random token, one per process."""
+    code = ("from omegaconf import OmegaConf; from quadtorch.training import register_resolvers; "
+            "register_resolvers(); print(OmegaConf.create({'d': '${run_id:}'}).d)")
+    ids = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() for _ in range(2)}
+    assert len(ids) == 2 and all(ids)
+    conf = (ROOT / "conf" / "config.yaml").read_text()
+    assert "%H-%M-%S}_${run_id:}" in conf and conf.count("${run_id:}") == 2       # run and sweep folders

@@ -6,15 +6,15 @@
 #      values (5 frames of 7 features, last 3 actions);
 #   3. BPTT on features from the distilled policy (`iterations` below).
 # Training episodes come from a mix of the default and the throw distributions (task.init_mix).
-num_envs: 256
-iterations: 50
+num_envs: 100
+iterations: 60
 policy:
   hidden: [256, 256]
   activation: relu
   out_init_scale: 0.01
 algo:
   lr: 1.0e-4
-  grad: simple
+  grad: lagged
 task:
   init: mix
 pretrain:
@@ -35,14 +35,16 @@ teacher:
     algo:
       lr: 1.0e-2
       grad: lagged
+    eval:
+      every: 50
 distill:
   num_envs: 256             # environments flying each DAgger round (one training episode each)
   init: mix                 # initial distribution of the DAgger episodes
   compile: false            # torch.compile the DAgger task's step (null: follow `compile`)
-  rounds: 12
-  beta: 0.5                 # round r >= 1: the teacher flies an environment with probability beta^r
-  epochs: 8                 # fitting epochs after every round
+  rounds: 8
+  beta: 0.0                 # round r >= 1: the teacher flies an environment with probability beta^r
+  epochs: 20                # fitting epochs after every round
   max_fit_pairs: 153600     # each epoch over a random sample of at most this many aggregated pairs
   batch_size: 1024
   lr: 1.0e-3
-  lr_final: 1.0e-4          # cosine decay over the rounds
+  lr_final: null            # cosine decay over the rounds to this; null: constant

@@ -7,7 +7,14 @@ defaults:
 scale: cpu                 # cpu (this 2-core machine) | paper (1000 envs, the paper's networks, a GPU)
 device: cpu
 seeds: [0, 1]
-algos: [ppo, bptt]
+algos: null               # the methods that run; null: methods_by_obs of the observation
+methods:                   # name -> train.py overrides
+  ppo: ["algo=ppo"]
+  bptt: ["algo=bptt"]      # the default recipe (features: privileged teacher, DAgger, BPTT on features)
+  bptt_paper: ["algo=bptt", "scale=paper"]   # the paper's recipe (pretraining, then BPTT) at this scale's budget
+methods_by_obs:
+  state: [ppo, bptt]
+  features: [ppo, bptt, bptt_paper]
 targets: [-15.0, -11.0, -7.0, -5.3]
 extra: []                  # overrides passed to every training run
 out: results/sample_efficiency_${obs.type}_${scale}
@@ -19,7 +26,8 @@ scales:
       ppo: ["iterations=250", "policy.hidden=[256,256]", "algo.critic_hidden=[256,256]"]
     features:
       common: ["num_envs=256", "eval.every=5", "checkpoint_every=1000", "policy.hidden=[256,256]"]
-      bptt: ["iterations=150", "pretrain.envs=100", "pretrain.steps=300", "pretrain.epochs=30"]
+      bptt: []
+      bptt_paper: ["iterations=150", "pretrain.envs=100", "pretrain.steps=300", "pretrain.epochs=30"]
       ppo: ["iterations=150", "algo.critic_hidden=[256,256]"]
   paper:
     state:
@@ -28,7 +36,8 @@ scales:
       ppo: ["iterations=1000"]
     features:
       common: ["num_envs=1000", "eval.every=10"]
-      bptt: ["iterations=2000"]
+      bptt: []
+      bptt_paper: ["iterations=2000"]
       ppo: ["iterations=2000"]
 hydra:
   run:

@@ -19,6 +19,7 @@ from omegaconf import DictConfig
 from quadtorch.bench.common import (as_list, curve_xy, publish_figures, run_training, scale_overrides, write_json,
                                     write_table)
 from quadtorch.bench.targets import crossings, paper_table
+from quadtorch.errors import ConfigError
 
 
 def ratio_lines(results: dict, targets: list[float]) -> str:
@@ -47,13 +48,16 @@ def run(cfg: DictConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     targets = [float(t) for t in cfg.targets]
-    algos = as_list(cfg.algos)
     obs = cfg.obs.type
+    algos = as_list(cfg.algos) if cfg.get("algos") is not None else as_list(cfg.methods_by_obs[obs])
+    for a in algos:
+        if a not in cfg.methods:
+            raise ConfigError("algos", f"{a!r} is not one of the methods {list(cfg.methods)}")
     common = [f"obs={obs}", f"device={cfg.device}"] + scale_overrides(cfg, obs, "common")
     runs: dict[str, list[dict]] = {a: [] for a in algos}
     for seed in cfg.seeds:
         for algo in algos:
-            overrides = common + [f"algo={algo}", f"seed={seed}", "progress=false"] + \
+            overrides = common + as_list(cfg.methods[algo]) + [f"seed={seed}", "progress=false"] + \
                 scale_overrides(cfg, obs, algo) + as_list(cfg.extra)
             runs[algo].append(run_training(overrides, out / f"{algo}_seed{seed}"))
     results = {a: crossings([r["curve"] for r in runs[a]], targets) for a in algos}
@@ -63,10 +67,18 @@ def run(cfg: DictConfig) -> dict:
               f"{summaries[algos[0]][0]['num_envs']} environments, seeds {list(cfg.seeds)}; "
               "samples in millions and training wall time (evaluation excluded) to the first evaluation "
               "whose return reaches the target; means over seeds.")
+    def pct(summ: list[dict], key: str) -> str:
+        return ", ".join("-" if s.get(key) is None else f"{100 * s[key]:.0f}%" for s in summ)
+
     final = "\n".join(f"- {a.upper()}: final evaluation return "
                       + ", ".join(f"{s['final_eval_return']:.2f}" for s in summaries[a])
-                      + f"; samples {summaries[a][0]['env_steps'] / 1e6:.2f} M; wall time "
-                      + ", ".join(f"{s['wall_time_s']:.0f} s" for s in summaries[a]) for a in algos)
+                      + f"; 10 s success {pct(summaries[a], 'success_rate_10s')}, crashes {pct(summaries[a], 'crash_rate_10s')}"
+                      + f"; from throws success {pct(summaries[a], 'success_rate_throw')}, crashes "
+                      + f"{pct(summaries[a], 'crash_rate_throw')}"
+                      + f"; samples {summaries[a][0]['env_steps'] / 1e6:.2f} M; training time "
+                      + ", ".join(f"{s['wall_time_s']:.0f} s" for s in summaries[a])
+                      + "; whole run " + ", ".join(f"{s.get('total_time_s', float('nan')):.0f} s" for s in summaries[a])
+                      for a in algos)
     if {"ppo", "bptt"} <= set(algos):
         final += "\n" + ratio_lines(results, targets)
     write_json(out / "results.json", {"obs": obs, "scale": cfg.scale, "seeds": list(cfg.seeds),
