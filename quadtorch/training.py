@@ -28,8 +28,20 @@ CURVE_COLUMNS = ("phase", "iteration", "env_steps", "wall_time_s", "eval_return"
 ALGORITHMS = ("bptt", "ppo")
 
 
+# every boolean of the configuration: text such as `compile=no` must not count as true
+BOOLEAN_KEYS = ("compile", "progress", "export", "task.randomize", "task.check_finite", "task.reward.crash_penalty",
+                "pretrain.enabled", "teacher.enabled", "eval.throw", "eval.long_every_eval")
+NULLABLE_BOOLEAN_KEYS = ("eval.compile", "distill.compile")
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Fail at start, naming the key, on values that cannot work."""
+    for key in BOOLEAN_KEYS + NULLABLE_BOOLEAN_KEYS:
+        v = OmegaConf.select(cfg, key, default="__absent__")
+        if v == "__absent__" or (v is None and key in NULLABLE_BOOLEAN_KEYS):
+            continue
+        if not isinstance(v, bool):
+            raise ConfigError(key, f"must be true or false, got {v!r}")
     resolve_device(cfg.device)
     resolve_dtype(cfg.dtype)
     if cfg.algo.name not in ALGORITHMS:

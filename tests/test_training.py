@@ -32,7 +32,9 @@ def _curve(out: Path) -> list[dict]:
 
 
 def test_bptt_short_run_learns_and_writes_outputs(tmp_path):
-    cfg = _cfg("num_envs=32", "iterations=20", "eval.every=10", "algo.lr=1e-2", "policy.hidden=[256,256]")
+    # the default distribution and no boundary cost: 32 envs of the default's throw mix are too noisy for 20 iterations
+    cfg = _cfg("num_envs=32", "iterations=20", "eval.every=10", "algo.lr=1e-2", "policy.hidden=[256,256]",
+               "task.init=default", "algo.boundary.weight=0")
     summary = Run(cfg, tmp_path).train()
     curve = _curve(tmp_path)
     assert [int(r["iteration"]) for r in curve] == [0, 10, 20]
@@ -147,6 +149,8 @@ def test_obs_specific_defaults():
     ("dtype=float16", "dtype"), ("policy.hidden=[]", "policy.hidden"), ("algo.grad=none", "algo.grad"),
     ("algo.lr=-1.0", "algo.lr"), ("task.delay=0.0305", "task.delay"), ("quadrotor.mass=-1", "quadrotor.mass"),
     ("algo.lr_schedule=linear", "algo.lr_schedule"), ("resume=/nonexistent/ckpt.pt", "resume"),
+    ("compile=no", "compile"), ("task.randomize=off", "task.randomize"), ("progress=nope", "progress"),
+    ("eval.throw=1", "eval.throw"),
 ])
 def test_bad_values_fail_at_start_naming_the_key(tmp_path, override, key):
     with pytest.raises(ConfigError) as e:

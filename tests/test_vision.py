@@ -47,9 +47,18 @@ def test_teacher_config_is_the_run_on_the_state_with_the_feature_delay():
     assert not t.teacher.enabled and not t.pretrain.enabled and t.export
 
 
-def test_feature_run_end_to_end(tmp_path):
-    s = Run(_cfg(), tmp_path).train()
-    rows = (tmp_path / "curve.csv").read_text().splitlines()
+@pytest.fixture(scope="module")
+def feature_run(tmp_path_factory):
+    """One tiny run of the whole feature trainer, shared by the tests below."""
+    out = tmp_path_factory.mktemp("features")
+    cfg = _cfg()
+    run = Run(cfg, out)
+    return cfg, run, run.train(), out
+
+
+def test_feature_run_end_to_end(feature_run):
+    _, _, s, out = feature_run
+    rows = (out / "curve.csv").read_text().splitlines()
     phases = [r.split(",")[0] for r in rows[1:]]
     assert phases == ["init", "distill", "distill", "bptt", "bptt"]
     steps = [int(r.split(",")[2]) for r in rows[1:]]
@@ -61,20 +70,18 @@ def test_feature_run_end_to_end(tmp_path):
         assert key in s, key
     assert s["distill_pairs"] == 2 * 8 * 150
     for name in ("teacher/policy.pt", "teacher/summary.json", "policy.pt", "trajectories_throw.png", "checkpoint.pt"):
-        assert (tmp_path / name).stat().st_size > 0, name
-    exported = torch.jit.load(str(tmp_path / "policy.pt"))
+        assert (out / name).stat().st_size > 0, name
+    exported = torch.jit.load(str(out / "policy.pt"))
     assert exported.obs_scale.numel() == 82                          # only the paper's feature observation
 
 
-def test_distilled_policy_flies_like_the_trained_one_from_the_contract(tmp_path):
+def test_distilled_policy_flies_like_the_trained_one_from_the_contract(feature_run):
     """The exported file, fed observations assembled from its docstring alone (not the task's
     observation code), flies exactly as the trained policy does in the project's evaluation."""
     from quadtorch.evaluation.contract import fly_exported
 
-    cfg = _cfg()
-    run = Run(cfg, tmp_path)
-    run.train()
-    exported = torch.jit.load(str(tmp_path / "policy.pt"))
+    cfg, run, _, out = feature_run
+    exported = torch.jit.load(str(out / "policy.pt"))
     ev = Evaluator(cfg.eval, partial(make_task, cfg))
     res = ev.run(run.policy, seconds=1.0, init="throw")
     task = make_task(cfg, num_envs=int(cfg.eval.num_envs), grad="none")
@@ -83,17 +90,13 @@ def test_distilled_policy_flies_like_the_trained_one_from_the_contract(tmp_path)
     assert torch.equal(flown["crashed"], res.crashed)
 
 
-def test_teacher_policy_can_be_given_and_must_be_a_state_policy(tmp_path):
-    state = Run(load_config(FAST + ["num_envs=8", "iterations=1", "eval.every=1", "policy.hidden=[32,32]"]),
-                tmp_path / "state")
-    state.train()
-    s = Run(_cfg(f"teacher.policy={tmp_path / 'state' / 'policy.pt'}"), tmp_path / "given").train()
+def test_teacher_policy_can_be_given_and_must_be_a_state_policy(feature_run, tmp_path):
+    _, _, _, out = feature_run
+    s = Run(_cfg(f"teacher.policy={out / 'teacher' / 'policy.pt'}", "iterations=1"), tmp_path / "given").train()
     assert "teacher_time_s" not in s and s["distill_rounds"] == 2
     assert not (tmp_path / "given" / "teacher").exists()
-    feat = Run(_cfg(), tmp_path / "feat")
-    feat.train()
     with pytest.raises(ConfigError) as e:
-        Run(_cfg(f"teacher.policy={tmp_path / 'feat' / 'policy.pt'}"), tmp_path / "bad").train()
+        Run(_cfg(f"teacher.policy={out / 'policy.pt'}"), tmp_path / "bad").train()
     assert e.value.key == "teacher.policy" and "82" in str(e.value)
 
 

@@ -7,14 +7,16 @@
 #   3. BPTT on features from the distilled policy (`iterations` below).
 # Training episodes come from a mix of the default and the throw distributions (task.init_mix).
 num_envs: 100
-iterations: 60
+iterations: 100
 policy:
   hidden: [256, 256]
   activation: relu
   out_init_scale: 0.01
 algo:
-  lr: 1.0e-4
+  lr: 3.0e-4
   grad: lagged
+  boundary:                 # auxiliary cost near the box faces (teacher and BPTT): braking before the ground
+    weight: 10.0
 task:
   init: mix
 pretrain:
@@ -41,10 +43,10 @@ distill:
   num_envs: 256             # environments flying each DAgger round (one training episode each)
   init: mix                 # initial distribution of the DAgger episodes
   compile: false            # torch.compile the DAgger task's step (null: follow `compile`)
-  rounds: 8
+  rounds: 10
   beta: 0.0                 # round r >= 1: the teacher flies an environment with probability beta^r
   epochs: 20                # fitting epochs after every round
-  max_fit_pairs: 153600     # each epoch over a random sample of at most this many aggregated pairs
+  max_fit_pairs: 250000     # each epoch over a random sample of at most this many aggregated pairs
   batch_size: 1024
   lr: 1.0e-3
   lr_final: null            # cosine decay over the rounds to this; null: constant

@@ -12,5 +12,11 @@ algo:
   # algo.grad=simple; algo.grad_full_from=N switches to full-model gradients from iteration N.
   grad: lagged
   grad_full_from: null
+  # auxiliary cost near the world box's faces: with episodes from throws too (task.init below), it
+  # teaches braking before the ground, which the crash cost (no gradient) cannot (docs/results.md)
+  boundary:
+    weight: 10.0
+task:
+  init: mix               # training episodes from the default and the throw distributions (task.init_mix)
 pretrain:
   enabled: false

@@ -9,10 +9,10 @@ interleaved_iterations: 10   # training iterations per mode timed after the runs
 out: results/ablation_gradient_${scale}
 scales:
   cpu:
-    # the paper's setting: 200 iterations, 100 envs, state task
-    common: ["obs=state", "algo=bptt", "algo.grad_full_from=null", "num_envs=100", "iterations=200", "eval.every=10", "checkpoint_every=1000"]
+    # the paper's setting: 200 iterations, 100 envs, state task, episodes from the default distribution
+    common: ["obs=state", "algo=bptt", "algo.grad_full_from=null", "num_envs=100", "iterations=200", "eval.every=10", "checkpoint_every=1000", "task.init=default", "algo.boundary.weight=0"]
   paper:
-    common: ["obs=state", "algo=bptt", "algo.grad_full_from=null", "num_envs=100", "iterations=200", "eval.every=10"]
+    common: ["obs=state", "algo=bptt", "algo.grad_full_from=null", "num_envs=100", "iterations=200", "eval.every=10", "task.init=default", "algo.boundary.weight=0"]
 hydra:
   run:
     dir: ${out}/hydra

@@ -22,13 +22,13 @@ scales:
   cpu:
     state:
       common: ["num_envs=256", "eval.every=5", "checkpoint_every=1000"]
-      bptt: ["iterations=100"]
+      bptt: ["iterations=100", "task.init=default", "algo.boundary.weight=0"]   # as measured in docs/results.md
       ppo: ["iterations=250", "policy.hidden=[256,256]", "algo.critic_hidden=[256,256]"]
     features:
-      common: ["num_envs=256", "eval.every=5", "checkpoint_every=1000", "policy.hidden=[256,256]"]
-      bptt: []
-      bptt_paper: ["iterations=150", "pretrain.envs=100", "pretrain.steps=300", "pretrain.epochs=30"]
-      ppo: ["iterations=150", "algo.critic_hidden=[256,256]"]
+      common: ["eval.every=5", "checkpoint_every=1000", "policy.hidden=[256,256]"]
+      bptt: []               # the default recipe as it is (its BPTT stage: 100 envs, 100 iterations)
+      bptt_paper: ["num_envs=256", "iterations=150", "pretrain.envs=100", "pretrain.steps=300", "pretrain.epochs=30"]
+      ppo: ["num_envs=256", "iterations=150", "algo.critic_hidden=[256,256]"]
   paper:
     state:
       common: ["num_envs=1000", "eval.every=10"]

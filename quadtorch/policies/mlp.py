@@ -65,9 +65,11 @@ class ExportedPolicy(nn.Module):
 
     ``raw`` is, for the state task, ``[p (m), vec(R) row-major, v (m/s), last 3 actions]`` and, for
     the feature task, ``[5 x 7 normalised feature coordinates (newest frame first), last 3
-    actions]``; actions are ``[c (m/s^2), wx, wy, wz (rad/s)]``, newest first. The observation
-    scaling of training (with the feature-history mix of `task.feature_history`) and the action
-    limits are stored inside.
+    actions]``; actions are ``[c (m/s^2), wx, wy, wz (rad/s)]``, newest first. At the first step
+    of an episode every frame is the current frame and every past action is hover ``[g, 0, 0, 0]``.
+    The observation scaling of training (with the feature-history mix of `task.feature_history`)
+    and the action limits are stored inside. ``python -m quadtorch.evaluate policy=PATH`` flies a
+    file from this description alone (:mod:`quadtorch.evaluation.contract`).
     """
 
     def __init__(self, net: nn.Module, obs_scale: Tensor, obs_offset: Tensor, action_low: Tensor, action_high: Tensor,
