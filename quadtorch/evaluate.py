@@ -15,6 +15,7 @@ configuration of ``conf/`` plus the overrides (the observation type follows the 
 from __future__ import annotations
 
 import json
+import math
 import sys
 from functools import partial
 from pathlib import Path
@@ -77,7 +78,6 @@ def evaluate_exported(path: str | Path, overrides: list[str]) -> dict:
         task.seed(int(cfg.eval.seed))
         initial = task.sample_initial(init=str(cfg.eval.init))
         res = fly_exported(policy, task, kind, initial, int(round(seconds / task.dt)))
-        import math
         ok = ~res["crashed"] & (res["position_error"] < float(tol.position_tol)) & \
             (res["speed"] < float(tol.velocity_tol)) & (res["cos_tilt"] > math.cos(math.radians(float(tol.tilt_tol_deg))))
         report[f"{seconds:g}s"] = {"eval_return": round(float(res["return"].mean()), 5),

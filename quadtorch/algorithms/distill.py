@@ -14,6 +14,7 @@ feature observation (:mod:`quadtorch.bench.feature_probe`).
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -118,7 +119,6 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
     for r in range(rounds):
         t0 = time.perf_counter()
         if lr_final is not None and rounds > 1:
-            import math
             for group in opt.param_groups:
                 group["lr"] = lr_final + (lr - lr_final) * 0.5 * (1.0 + math.cos(math.pi * r / (rounds - 1)))
         student.eval()
