@@ -96,18 +96,6 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
     return t
 
 
-def load_teacher(path: str | Path, device: torch.device, state_dim: int):
-    """An exported state policy (``policy.pt``) as a function of the raw state observation."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError("teacher.policy", f"no exported policy at {str(path)!r} (train one with `python train.py`)")
-    teacher = torch.jit.load(str(path), map_location=str(device))
-    n = int(teacher.obs_scale.numel())
-    if n != state_dim:
-        raise ConfigError("teacher.policy", f"{str(path)!r} takes {n} observation values; a state policy takes {state_dim}")
-    return teacher
-
-
 def register_resolvers() -> None:
     """``${run_id:}``: this process's id and a random token (one value per process)."""
     if not OmegaConf.has_resolver("run_id"):
@@ -263,7 +251,7 @@ class Run:
 
         The teacher's samples and training time count towards this run's (the curve's first
         rows after the untrained policy are the DAgger rounds, evaluated on the feature task)."""
-        from quadtorch.algorithms.distill import dagger
+        from quadtorch.algorithms.distill import dagger, load_teacher
 
         tc, dc = self.cfg.teacher, self.cfg.distill
         info: dict[str, Any] = {}
@@ -285,8 +273,7 @@ class Run:
         opts = {} if dc.get("compile") is None else {"compile": bool(dc.compile)}
         task = self.make_task(num_envs=int(dc.num_envs), grad="none", seed=int(self.cfg.seed) + 4, init=str(dc.init),
                               **opts)
-        teacher = load_teacher(path, task.device, task.raw_state_observation(task.state).shape[1])
-        teacher_fn = lambda raw: teacher(raw.to(torch.float32)).to(task.dtype)  # noqa: E731
+        teacher_fn = load_teacher(path, task)
 
         def on_round(rec) -> None:
             self.env_steps += rec.env_steps

@@ -18,6 +18,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -36,6 +37,20 @@ class DaggerRound:
     seconds: float
     env_steps: int = 0          # simulator steps of this round
     metrics: dict = field(default_factory=dict)
+
+
+def load_teacher(path: str | Path, task: HoverTask, key: str = "teacher.policy") -> Callable[[Tensor], Tensor]:
+    """An exported state policy (``policy.pt``) as a function of ``task``'s raw state observation
+    (float32 inside, the task's dtype out); a missing file or another observation size is refused
+    naming ``key``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(key, f"no exported policy at {str(path)!r} (train one with `python train.py`)")
+    teacher = torch.jit.load(str(path), map_location=str(task.device))
+    n, state_dim = int(teacher.obs_scale.numel()), task.raw_state_observation(task.state).shape[1]
+    if n != state_dim:
+        raise ConfigError(key, f"{str(path)!r} takes {n} observation values; a state policy takes {state_dim}")
+    return lambda raw: teacher(raw.to(torch.float32)).to(task.dtype)
 
 
 def state_labels(task: HoverTask) -> Tensor:

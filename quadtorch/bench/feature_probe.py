@@ -19,13 +19,12 @@ import torch
 from omegaconf import DictConfig
 
 from quadtorch.bench.common import as_list, publish_figures, write_json, write_table
-from quadtorch.errors import ConfigError
 
 
 def run(cfg: DictConfig) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
-    from quadtorch.algorithms.distill import dagger
+    from quadtorch.algorithms.distill import dagger, load_teacher
     from quadtorch.config import load_config, make_task
     from quadtorch.evaluation import Evaluator
     from quadtorch.training import build_policy
@@ -36,15 +35,8 @@ def run(cfg: DictConfig) -> dict:
     fcfg = load_config(["obs=features"] + base)
     scfg = load_config(["obs=state"] + base)
     path = Path(str(cfg.teacher))
-    if not path.is_file():
-        raise ConfigError("teacher", f"no exported policy at {str(path)!r} (train one with `python train.py`)")
-    teacher = torch.jit.load(str(path), map_location=str(cfg.device))
     task = make_task(fcfg, grad="none")
-    n_state = task.raw_state_observation(task.state).shape[1]
-    if teacher.obs_scale.numel() != n_state:
-        raise ConfigError("teacher", f"expects {teacher.obs_scale.numel()} observation values; a state-based "
-                                     f"policy takes {n_state}")
-    teacher_fn = lambda raw: teacher(raw.to(torch.float32)).to(task.dtype)  # noqa: E731
+    teacher_fn = load_teacher(path, task, key="teacher")
 
     # the teacher on the shared evaluation (it flies on the state; the evaluator hands it the scaled one)
     s_eval = Evaluator(scfg.eval, partial(make_task, scfg))
