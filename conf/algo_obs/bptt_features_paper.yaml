@@ -1,8 +1,7 @@
 # @package _global_
 # The paper's recipe for BPTT from visual features (scale=paper): MLP 82-1024-1024-4, Adam 1e-3 with
 # cosine decay, simple-model surrogate gradients, 1000 environments, 2000 iterations, after
-# state-representation pretraining on 100 x 1000 pairs for 500 epochs. About an hour of pretraining
-# alone on two CPU cores; meant for device=cuda.
+# state-representation pretraining on 100 x 1000 pairs for 500 epochs; meant for device=cuda.
 num_envs: 1000
 iterations: 2000
 policy:
