@@ -15,7 +15,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from quadtorch.errors import ConfigError
-from quadtorch.training import Run, register_resolvers
+from quadtorch.training import Interrupted, Run, register_resolvers
 
 register_resolvers()          # before Hydra composes: the run folder's name uses ${run_id:}
 
@@ -28,6 +28,9 @@ def main(cfg: DictConfig) -> float:
     except ConfigError as e:
         print(f"error: invalid configuration: {e}", file=sys.stderr)
         sys.exit(2)
+    except Interrupted as e:
+        print(f"interrupted: {e}", file=sys.stderr)
+        sys.exit(130 if e.signame == "SIGINT" else 143)
     print(json.dumps({k: summary[k] for k in ("algo", "obs", "final_eval_return", "success_rate",
                                                "success_rate_10s", "env_steps", "wall_time_s")}, indent=2))
     print(f"outputs: {out_dir}")

@@ -65,8 +65,14 @@ def resolve_device(name: str | torch.device) -> torch.device:
         dev = torch.device(name)
     except (RuntimeError, TypeError):
         raise ConfigError("device", f"not a torch device: {name!r}") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError("device", f"must be cpu, cuda or cuda:N, got {name!r}")
+    if dev.type == "cpu" and dev.index not in (None, 0):
+        raise ConfigError("device", f"{name!r}: there is one cpu device; use device=cpu")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device", f"{name!r} requested but CUDA is not available on this machine")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError("device", f"{name!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return dev
 
 

@@ -27,16 +27,14 @@ from quadtorch.config import make_task
 from quadtorch.errors import ConfigError
 from quadtorch.evaluation import Evaluator
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
+from quadtorch.utils.checkpoint import load_checkpoint
 
 
 def load_policy(checkpoint: str | Path, overrides: list[str] | None = None):
     """``(cfg, task, act)`` for a run checkpoint: ``act(obs)`` gives deterministic actions."""
     from quadtorch.training import build_algorithm, build_policy
 
-    path = Path(checkpoint)
-    if not path.is_file():
-        raise ConfigError("checkpoint", f"no checkpoint at {str(path)!r}")
-    ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(checkpoint, "checkpoint")
     cfg = OmegaConf.create(ckpt["config"])
     if overrides:
         OmegaConf.set_struct(cfg, True)

@@ -19,10 +19,12 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from quadtorch.config import make_task, resolve_device, resolve_dtype
+from quadtorch.dynamics.model import check_grad_mode
 from quadtorch.errors import ConfigError
 from quadtorch.evaluation import EvalResult, Evaluator
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
 from quadtorch.policies import MLPPolicy, export_policy
+from quadtorch.utils.checkpoint import load_checkpoint, remove_stray_tmp, save_checkpoint
 
 CURVE_COLUMNS = ("phase", "iteration", "env_steps", "wall_time_s", "eval_return", "success_rate")
 ALGORITHMS = ("bptt", "ppo")
@@ -65,6 +67,7 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError("threads", f"must be a positive integer or null, got {cfg.threads}")
     if cfg.get("time_limit_s") is not None and not float(cfg.time_limit_s) > 0:
         raise ConfigError("time_limit_s", f"must be a positive number of seconds or null, got {cfg.time_limit_s}")
+    check_grad_mode(str(cfg.algo.grad), "algo.grad")
     if cfg.resume is not None and not Path(str(cfg.resume)).is_file():
         raise ConfigError("resume", f"no checkpoint at {cfg.resume!r}")
 
@@ -150,11 +153,67 @@ class RunLock:
             pass
 
 
-def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    """Write ``payload`` atomically (temporary file in the same folder, then rename)."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+# keys a resumed run may change: they alter neither the training nor its numbers
+RESUME_MUTABLE = ("iterations", "resume", "progress", "threads", "time_limit_s", "checkpoint_every", "export",
+                  "eval.every", "eval.long_every_eval", "eval.plot_envs")
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out if out or not prefix else {prefix[:-1]: {}}
+    return {prefix[:-1]: d}
+
+
+def resume_changes(stored: dict, cfg: DictConfig) -> list[str]:
+    """The keys whose value differs between a checkpoint's configuration and ``cfg`` and that would
+    alter the result (everything but :data:`RESUME_MUTABLE`), as ``key: stored -> given``."""
+    old, new = _flatten(stored), _flatten(OmegaConf.to_container(cfg, resolve=True))
+    follows = _flatten(OmegaConf.to_container(cfg, resolve=False))
+    # a decay length that follows `iterations` follows it when a run is extended
+    extra = tuple(k for k, v in follows.items() if v == "${iterations}")
+    mutable = lambda k: any(k == m or k.startswith(m + ".") for m in RESUME_MUTABLE + extra)
+    return [f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}"
+            for k in sorted(set(old) | set(new)) if not mutable(k) and old.get(k, "<absent>") != new.get(k, "<absent>")]
+
+
+class Interrupted(Exception):
+    """The run was stopped by SIGINT or SIGTERM; ``checkpoint`` is where it can resume from (or None)."""
+
+    def __init__(self, signame: str, checkpoint: Path | None, iteration: int):
+        self.signame, self.checkpoint, self.iteration = signame, checkpoint, iteration
+        where = f"resume with resume={checkpoint}" if checkpoint else "no checkpoint was written yet"
+        super().__init__(f"stopped by {signame} at iteration {iteration}; {where}")
+
+
+class StopSignals:
+    """While active, the first SIGINT or SIGTERM asks the run to stop at the end of the current
+    iteration (and write a checkpoint there); a second one stops at once."""
+
+    requested: str | None = None
+
+    def __enter__(self):
+        import signal
+        import threading
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        import signal
+        if StopSignals.requested is not None:
+            raise KeyboardInterrupt
+        StopSignals.requested = signal.Signals(signum).name
+
+    def __exit__(self, *exc):
+        import signal
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        return False
 
 
 class Run:
@@ -162,6 +221,14 @@ class Run:
 
     def __init__(self, cfg: DictConfig, out_dir: str | Path):
         validate_config(cfg)
+        self.resume = None
+        if cfg.resume is not None:                 # before anything is built: refuse a changed configuration
+            self.resume = load_checkpoint(str(cfg.resume), "resume")
+            changed = resume_changes(self.resume["config"], cfg)
+            if changed:
+                raise ConfigError("resume", f"{cfg.resume!r} was trained with another configuration; a resumed run "
+                                            f"may change only {', '.join(RESUME_MUTABLE[:1] + RESUME_MUTABLE[2:])}. "
+                                            f"Changed: {'; '.join(changed)}")
         self.cfg = cfg
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -288,6 +355,8 @@ class Run:
             if self.bar is not None:
                 self.bar.set_postfix({"eval": f"{res.mean_return:.2f}", "fit": f"{rec.fit_loss:.4f}"})
                 self.bar.update(1)
+            if StopSignals.requested is not None:     # the feature policy has no checkpoint before BPTT
+                raise Interrupted(StopSignals.requested, None, 0)
 
         if bool(self.cfg.progress):
             from tqdm.auto import tqdm
@@ -311,17 +380,27 @@ class Run:
     # ------------------------------------------------------------------ main loop
     def train(self) -> dict[str, Any]:
         lock = RunLock(self.out)
+        remove_stray_tmp(self.out)                 # left by a write that was killed; this folder is ours now
         try:
-            return self._train()
+            with StopSignals():
+                return self._train()
         finally:
             lock.release()
 
+    def _stop_requested(self, algo) -> None:
+        """At an iteration boundary: if a stop was asked for, checkpoint here and raise :class:`Interrupted`."""
+        sig = StopSignals.requested
+        if sig is None:
+            return
+        StopSignals.requested = None
+        self._write_curve()
+        self._checkpoint(algo)
+        raise Interrupted(sig, self.out / "checkpoint.pt", self.iteration)
+
     def _train(self) -> dict[str, Any]:
         cfg = self.cfg
-        resume = None
-        if cfg.resume is not None:
-            resume = torch.load(str(cfg.resume), map_location=self.task.device, weights_only=False)
-        else:
+        resume = self.resume
+        if resume is None:
             if cfg.get("pretrain", {}).get("enabled", False):
                 self._pretrain()
             if cfg.get("teacher", {}).get("enabled", False):
@@ -372,6 +451,7 @@ class Run:
                 self._write_curve()
             if self.iteration % int(cfg.checkpoint_every) == 0 or self.iteration == n_iter:
                 self._checkpoint(algo)
+            self._stop_requested(algo)
             if bar is not None:
                 post = {"return": f"{m['train_return']:.2f}", "steps/s": f"{sps:,.0f}"}
                 if last_eval is not None:

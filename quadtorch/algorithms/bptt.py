@@ -157,9 +157,12 @@ class BPTT:
 
     # ------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        return {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "scheduler": self.scheduler.state_dict(), "task_rng": self.task.generator.get_state(),
-                "started": self._started}
+        state = {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
+                 "scheduler": self.scheduler.state_dict(), "task_rng": self.task.generator.get_state(),
+                 "started": self._started}
+        if self.window < self.task.episode_steps and self._started:   # episodes continue in the next window
+            state["task_state"] = self.task.state_snapshot()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy.load_state_dict(state["policy"])
@@ -167,3 +170,5 @@ class BPTT:
         self.scheduler.load_state_dict(state["scheduler"])
         self.task.generator.set_state(state["task_rng"])
         self._started = bool(state.get("started", False))
+        if "task_state" in state:
+            self.task.restore_state(state["task_state"])

@@ -314,15 +314,22 @@ class PPO:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
+        # the episodes in flight: the task's state and the collector's carrier (the last observation,
+        # the running episode reward), so that a resumed run continues them exactly
         return {"actor": self.gaussian.state_dict(), "critic": self.critic.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                "task_rng": self.task.generator.get_state()}
+                "task_rng": self.task.generator.get_state(), "task_state": self.task.state_snapshot(),
+                "carrier": self.collector._carrier.clone()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore networks, optimiser, schedule and the task generator; restart every episode."""
+        """Restore networks, optimiser, schedule, the task generator and the episodes in flight."""
         self.gaussian.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.task.generator.set_state(state["task_rng"])
-        self.collector.reset()
+        if "task_state" in state and "carrier" in state:
+            self.task.restore_state(state["task_state"])
+            self.collector._carrier.update(state["carrier"].to(self.collector._carrier.device))
+        else:                                   # a checkpoint of an earlier quadtorch
+            self.collector.reset()

@@ -28,6 +28,7 @@ from quadtorch.bench.common import (as_list, make_bptt, paired_curves_figure, ru
                                     write_json, write_table)
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
+from quadtorch.utils.checkpoint import load_checkpoint
 
 
 def gradient_cosine(overrides: list[str], policy_state: dict | None, seed: int, modes: Sequence[str]
@@ -85,7 +86,7 @@ def run(cfg: DictConfig) -> dict:
     seed0 = int(cfg.seeds[0])
     cos = {"init": gradient_cosine(base, None, seed0, modes)}
     for mode in modes:
-        ckpt = torch.load(Path(runs[mode][0]["out"]) / "checkpoint.pt", map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(Path(runs[mode][0]["out"]) / "checkpoint.pt")
         cos[f"trained_{mode}"] = gradient_cosine(base, ckpt["algorithm"]["policy"], seed0, modes)
 
     colors = dict(zip(DIFFERENTIABLE_MODES, ("tab:blue", "tab:green", "tab:orange")))

@@ -67,6 +67,11 @@ class QuadrotorParams:
         return math.sqrt(self.mass * self.gravity / (4.0 * self.thrust_coefficient))
 
     @property
+    def max_rotor_thrust(self) -> float:
+        """The most thrust one rotor gives: ``thrust_max``, or less where the top motor speed caps it."""
+        return min(self.thrust_max, self.thrust_coefficient * self.motor_speed_max ** 2)
+
+    @property
     def collective_thrust_bounds(self) -> tuple[float, float]:
         """Mass-normalised collective thrust range ``[4 f_min / m, 4 f_max / m]``."""
         return 4.0 * self.thrust_min / self.mass, 4.0 * self.thrust_max / self.mass
@@ -110,6 +115,13 @@ class QuadrotorParams:
         rho = _positive(drag, "air_density", f"{prefix}.drag")
         cd = _vector(drag, "drag_coefficients", f"{prefix}.drag", 3, positive=False)
         area = _vector(drag, "frontal_areas", f"{prefix}.drag", 3, positive=False)
+        for key, vals in (("drag_coefficients", cd), ("frontal_areas", area)):
+            if any(x < 0 for x in vals):      # negative drag pumps energy in: a NaN some seconds later
+                raise ConfigError(f"{prefix}.drag.{key}", f"entries must not be negative, got {vals}")
+        if 4 * min(f_max, kf * w_max ** 2) <= mass * gravity:
+            raise ConfigError(f"{prefix}.thrust_coefficient", f"four rotors at motor_speed_max give "
+                                                              f"{4 * kf * w_max ** 2:.3g} N (thrust_coefficient x "
+                                                              f"motor_speed_max^2), which cannot lift the vehicle")
 
         A = torch.tensor(
             [
@@ -143,3 +155,15 @@ class QuadrotorParams:
             kappa=kappa,
             drag_coefficient=0.5 * rho * torch.tensor(cd, **t) * torch.tensor(area, **t),
         )
+
+
+def rate_loop_spectral_radius(P: QuadrotorParams, sim_dt: float) -> float:
+    """Spectral radius of the linearised 1 kHz body-rate loop as the full model integrates it (Euler
+    for the rates, exact first-order rotor lag): per axis ``[w, a] -> [w + dt a, e a - (1 - e) K w]``
+    with ``e = exp(-dt / tau)``. Below 1: the loop settles; at or above 1 it diverges."""
+    e = math.exp(-sim_dt / P.motor_time_constant)
+    rho = 0.0
+    for k in P.rate_gains.detach().cpu().double().tolist():
+        m = torch.tensor([[1.0, sim_dt], [-(1.0 - e) * k, e]], dtype=torch.float64)
+        rho = max(rho, float(torch.linalg.eigvals(m).abs().max()))
+    return rho

@@ -17,6 +17,7 @@ from torch import Tensor
 
 from quadtorch.dynamics import QuadrotorDynamics, QuadrotorParams, QuadState, delay_schedule
 from quadtorch.dynamics.model import check_grad_mode
+from quadtorch.dynamics.params import rate_loop_spectral_radius
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.sensors import DoubleSphereCamera
 from quadtorch.tasks.reward import HoverReward
@@ -112,6 +113,27 @@ class InitMixture:
         return par[:, 0:1], par[:, 1], par[:, 2:3], par[:, 3:4]
 
 
+def _number(cfg: Mapping[str, Any], key: str, prefix: str = "task", integer: bool = False,
+            minimum: float = 0.0, strict: bool = True) -> float | int:
+    """``cfg[key]`` as a finite number (an integer where ``integer``) above ``minimum`` (or equal to it
+    where not ``strict``), else a :class:`ConfigError` naming ``prefix.key``."""
+    v = cfg.get(key)
+    kind = "an integer" if integer else "a number"
+    ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
+    if isinstance(v, bool) or not ok_type or not math.isfinite(v):
+        raise ConfigError(f"{prefix}.{key}", f"must be {kind}, got {v!r}")
+    if v < minimum or (strict and v == minimum):
+        raise ConfigError(f"{prefix}.{key}", f"must be {'above' if strict else 'at least'} {minimum:g}, got {v!r}")
+    return int(v) if integer else float(v)
+
+
+def _map_state(fn, state: TaskState, *others: TaskState) -> TaskState:
+    """``fn`` over the tensors of a :class:`TaskState` (and the matching tensors of ``others``)."""
+    quad = QuadState(*(fn(*xs) for xs in zip(state.quad, *(o.quad for o in others))))
+    rest = [fn(*xs) for xs in zip(state[1:], *(o[1:] for o in others))]
+    return TaskState(quad, *rest)
+
+
 def _floats(cfg: Mapping[str, Any], key: str, length: int, prefix: str = "task") -> list[float]:
     try:
         vals = [float(x) for x in cfg[key]]
@@ -159,12 +181,21 @@ class HoverTask:
         t = dict(device=self.device, dtype=dtype)
 
         self.params = QuadrotorParams.from_config(quad_cfg, device=self.device, dtype=dtype)
-        self.dt = float(task_cfg["dt"])
-        self.sim_dt = float(task_cfg["sim_dt"])
+        self.dt = _number(task_cfg, "dt")
+        self.sim_dt = _number(task_cfg, "sim_dt")
         delay = task_cfg.get("delay") if delay is None else delay
         if delay is None:
             raise ConfigError("task.delay", "no command delay given (set task.delay or obs.delay)")
-        self.delay = float(delay)
+        self.delay = _number({"delay": delay}, "delay", strict=False)
+        episode_s = _number(task_cfg, "episode_steps", integer=True) * self.dt
+        if self.delay >= episode_s:
+            raise ConfigError("task.delay", f"a command delay of {self.delay:g} s is not shorter than the "
+                                            f"{episode_s:g} s episode (task.episode_steps x task.dt)")
+        rho = rate_loop_spectral_radius(self.params, self.sim_dt)
+        if not rho < 1.0:
+            raise ConfigError("quadrotor.rate_gains", f"{self.params.rate_gains.tolist()} make the body-rate loop "
+                                                      f"unstable at task.sim_dt = {self.sim_dt:g} s (spectral radius "
+                                                      f"{rho:.3f} >= 1); lower the gains or the integration step")
         self.schedule = delay_schedule(self.delay, self.dt, self.sim_dt)
         self.dynamics = QuadrotorDynamics(self.params, self.schedule, grad)
         # a tensor, so that changing the episode length does not recompile the step
@@ -177,6 +208,11 @@ class HoverTask:
         for key, (lo, hi) in (("thrust_scale", self.thrust_range), ("drag_scale", self.drag_range)):
             if not 0 <= lo <= hi:
                 raise ConfigError(f"task.randomization.{key}", f"must be [low, high] with 0 <= low <= high, got {[lo, hi]}")
+        lift = 4 * self.params.max_rotor_thrust * (self.thrust_range[0] if self.randomize else 1.0)
+        if lift <= self.params.mass * self.params.gravity:
+            key = "task.randomization.thrust_scale" if self.randomize and self.thrust_range[0] < 1.0 else "quadrotor.thrust_max"
+            raise ConfigError(key, f"four rotors give at most {lift:.3g} N, which cannot lift the "
+                                   f"{self.params.mass * self.params.gravity:.3g} N vehicle")
         self.box_low = torch.tensor(_floats(task_cfg, "box_low", 3), **t)
         self.box_high = torch.tensor(_floats(task_cfg, "box_high", 3), **t)
         if not bool((self.box_high > self.box_low).all()):
@@ -208,18 +244,16 @@ class HoverTask:
         self.action_low = torch.tensor([c_lo] + [-r for r in rates], **t)
         self.action_high = torch.tensor([c_hi] + rates, **t)
         self.u_hover = torch.tensor([self.params.gravity, 0.0, 0.0, 0.0], **t)
-        self.v_bound = float(task_cfg["obs_velocity_bound"])
-        self.n_actions_obs = int(task_cfg["action_history"])
+        self.v_bound = _number(task_cfg, "obs_velocity_bound")
+        self.n_actions_obs = _number(task_cfg, "action_history", integer=True, strict=False)
         self.history = max(self.schedule.history, self.n_actions_obs, 1)
 
         feats = task_cfg["features"]
         self.feature_points = torch.tensor([[float(x), float(y), 0.0] for x, y in feats], **t)
-        self.n_frames = int(task_cfg["feature_frames"]) if obs == "features" else 0
+        self.n_frames = _number(task_cfg, "feature_frames", integer=True) if obs == "features" else 0
         if obs == "features":
             if camera_cfg is None:
                 raise ConfigError("camera", "obs='features' needs a camera config")
-            if self.n_frames < 1:
-                raise ConfigError("task.feature_frames", f"must be positive, got {self.n_frames}")
             self.camera = DoubleSphereCamera.from_config(camera_cfg, device=self.device, dtype=dtype)
         else:
             self.camera = DoubleSphereCamera.from_config(camera_cfg, device=self.device, dtype=dtype) \
@@ -511,6 +545,15 @@ class HoverTask:
         nxt, obs, reward, terminated, truncated, quad = self._step_fn(self.state, action, noise)
         self.state = nxt
         return StepOutput(obs, reward, terminated, truncated, quad)
+
+    def state_snapshot(self) -> TaskState:
+        """A detached copy of the current state (what a checkpoint keeps of the episodes in flight)."""
+        return _map_state(lambda x: x.detach().clone(), self.state)
+
+    def restore_state(self, state: TaskState) -> None:
+        """Continue from a :meth:`state_snapshot` (moved to this task's device and dtype)."""
+        ref = self.state
+        self.state = _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
 
     def detach_(self) -> None:
         """Cut the autograd history of the current state (start of a new training window)."""

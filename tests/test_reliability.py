@@ -1,0 +1,140 @@
+"""No silent wrong results: bad values refused by name, resume exact or refused, damaged
+checkpoints refused, a stopped run resumable (issue #10)."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from quadtorch.config import load_config
+from quadtorch.errors import ConfigError
+from quadtorch.evaluate import load_policy
+from quadtorch.training import Run
+from quadtorch.utils.checkpoint import load_checkpoint, save_checkpoint
+
+ROOT = Path(__file__).resolve().parent.parent
+FAST = ["compile=false", "progress=false", "eval.num_envs=16", "policy.hidden=[32,32]", "threads=2",
+        "task.sim_dt=0.005", "eval.long_seconds=1.0", "eval.throw=false"]
+
+
+def _cfg(*overrides: str):
+    return load_config(FAST + list(overrides))
+
+
+@pytest.mark.parametrize("override,key", [
+    # physically impossible settings
+    ("quadrotor.thrust_coefficient=1e-9", "quadrotor.thrust_coefficient"),
+    ("quadrotor.rate_gains=[5000,5000,5000]", "quadrotor.rate_gains"),
+    ("task.delay=10.0", "task.delay"),
+    ("task.obs_velocity_bound=0", "task.obs_velocity_bound"),
+    ("task.obs_velocity_bound=-2.0", "task.obs_velocity_bound"),
+    ("task.sim_dt=0", "task.sim_dt"),
+    ("quadrotor.drag.drag_coefficients=[-1,-1,-1]", "quadrotor.drag.drag_coefficients"),
+    ("task.randomization.thrust_scale=[0,0]", "task.randomization.thrust_scale"),
+    # messages that named the wrong key or none
+    ("task.dt=0", "task.dt"), ("task.dt=fast", "task.dt"), ("algo.grad=foo", "algo.grad"),
+    ("eval.init=foo", "eval.init"), ("device=cpu:5", "device"), ("device=meta", "device"),
+    ("task.action_history=-1", "task.action_history"), ("obs=features task.feature_frames=0", "task.feature_frames"),
+])
+def test_impossible_or_mistyped_settings_are_refused_by_name(tmp_path, override, key):
+    with pytest.raises(ConfigError) as e:
+        Run(_cfg("num_envs=2", "iterations=1", *override.split()), tmp_path).train()
+    assert str(e.value).startswith(key + ":"), str(e.value)
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("short")
+    Run(_cfg("num_envs=4", "iterations=2", "eval.every=2", "seed=1"), out).train()
+    return out
+
+
+@pytest.mark.parametrize("override,changed", [
+    ("seed=7", "seed"), ("num_envs=5", "num_envs"), ("algo.grad=full", "algo.grad"),
+    ("policy.activation=tanh", "policy.activation"), ("quadrotor=heavy", "quadrotor.mass"),
+    ("obs=features", "obs.type"),
+])
+def test_resume_refuses_a_changed_configuration(tmp_path, short_run, override, changed):
+    with pytest.raises(ConfigError) as e:
+        Run(_cfg("num_envs=4", "iterations=3", "eval.every=2", "seed=1", f"resume={short_run / 'checkpoint.pt'}",
+                 override), tmp_path).train()
+    assert str(e.value).startswith("resume:") and changed in str(e.value), str(e.value)
+
+
+def test_resume_may_extend_a_run(tmp_path, short_run):
+    s = Run(_cfg("num_envs=4", "iterations=3", "eval.every=2", "seed=1", "progress=true",
+                 f"resume={short_run / 'checkpoint.pt'}"), tmp_path).train()
+    assert s["iterations"] == 3
+
+
+def _damaged(tmp_path: Path, short_run: Path) -> dict[str, Path]:
+    good = (short_run / "checkpoint.pt").read_bytes()
+    files = {"empty": b"", "truncated": good[: len(good) // 2], "text": b"not a checkpoint\n"}
+    # one byte changed inside the stored payload (a tensor's data), the archive itself stays valid
+    outer = torch.load(short_run / "checkpoint.pt", weights_only=True)
+    data = bytearray(outer["payload"])
+    data[len(data) // 2] ^= 0x01
+    outer["payload"] = bytes(data)
+    torch.save(outer, tmp_path / "flipped.pt")
+    paths = {"flipped": tmp_path / "flipped.pt", "exported policy": short_run / "policy.pt"}
+    for name, content in files.items():
+        paths[name] = tmp_path / f"{name}.pt"
+        paths[name].write_bytes(content)
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    paths["other torch file"] = tmp_path / "other.pt"
+    return paths
+
+
+def test_damaged_checkpoints_are_refused_naming_the_file(tmp_path, short_run):
+    for name, path in _damaged(tmp_path, short_run).items():
+        with pytest.raises(ConfigError) as e:
+            Run(_cfg("num_envs=4", "iterations=3", "seed=1", f"resume={path}"), tmp_path / "run").train()
+        assert str(e.value).startswith("resume:") and str(path) in str(e.value), (name, str(e.value))
+        with pytest.raises(ConfigError) as e:
+            load_policy(path)
+        assert str(e.value).startswith("checkpoint:"), (name, str(e.value))
+    assert "exported policy" in str(pytest.raises(ConfigError, load_checkpoint, short_run / "policy.pt").value)
+
+
+def test_checkpoint_round_trip_and_no_tmp_left(tmp_path):
+    payload = {"algorithm": {"w": torch.arange(5.0)}, "config": {"seed": 0}}
+    save_checkpoint(tmp_path / "c.pt", payload)
+    assert torch.equal(load_checkpoint(tmp_path / "c.pt")["algorithm"]["w"], payload["algorithm"]["w"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.pt"]
+
+
+@pytest.mark.parametrize("mode", [["algo.window=10", "task.episode_steps=25"], ["algo=ppo", "algo.frames_per_env=10"]],
+                         ids=["bptt-window-shorter-than-episode", "ppo"])
+def test_resume_continues_episodes_in_flight_exactly(tmp_path, mode):
+    common = ["num_envs=4", "eval.every=1", "checkpoint_every=1", "seed=2", "algo.lr_decay_iterations=3", *mode]
+    full = Run(_cfg(*common, "iterations=3"), tmp_path / "full").train()
+    Run(_cfg(*common, "iterations=2"), tmp_path / "part").train()
+    res = Run(_cfg(*common, "iterations=3", f"resume={tmp_path / 'part' / 'checkpoint.pt'}"), tmp_path / "res").train()
+    assert res["final_eval_return"] == full["final_eval_return"]
+    assert res["env_steps"] == full["env_steps"]
+
+
+def test_sigterm_leaves_a_resumable_checkpoint_and_stray_tmp_files_go(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / ".checkpoint.pt.99999.tmp").write_bytes(b"half a write")       # a killed write of an earlier run
+    cmd = [sys.executable, str(ROOT / "train.py"), *FAST, "num_envs=4", "iterations=100000", "eval.every=100000",
+           "checkpoint_every=100000", f"hydra.run.dir={out}"]
+    p = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "tb").exists() and time.time() < deadline and p.poll() is None:
+        time.sleep(0.5)
+    time.sleep(3.0)                                     # some iterations in
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 143, err[-2000:]
+    assert "resume=" in err and "Traceback" not in err, err[-2000:]
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    assert ckpt["iteration"] >= 1
+    assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))
+    assert not (out / ".lock").exists()
