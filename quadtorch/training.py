@@ -72,6 +72,43 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError("resume", f"no checkpoint at {cfg.resume!r}")
 
 
+def estimate_memory_bytes(cfg: DictConfig) -> int:
+    """What a training iteration holds at its peak, roughly: BPTT keeps every step's activations for
+    the backward pass (``num_envs x window`` steps of about ``2 x sum(hidden)`` values, more with
+    the full model's unrolled substeps); PPO stores its batch. Calibrated on this project's runs."""
+    width = 8 if str(cfg.dtype) == "float64" else 4
+    envs, hidden = int(cfg.num_envs), sum(int(h) for h in cfg.policy.hidden)
+    if cfg.algo.name == "bptt":
+        window = int(cfg.algo.window) if cfg.algo.get("window") is not None else int(cfg.task.episode_steps)
+        per_step = 2 * hidden + 256 + (1024 if str(cfg.algo.grad) == "full" else 0)
+        return envs * window * per_step * width
+    return envs * int(cfg.algo.frames_per_env) * (2 * 82 + 64) * width
+
+
+def available_memory_bytes(device: torch.device) -> int | None:
+    """Free memory of ``device`` (``None`` where it cannot be told)."""
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(cfg: DictConfig) -> None:
+    """Refuse, with the estimate, a run that would not fit in memory (instead of an allocator crash later)."""
+    need = estimate_memory_bytes(cfg)
+    free = available_memory_bytes(resolve_device(cfg.device))
+    if free is not None and need > 0.9 * free:
+        raise ConfigError("num_envs", f"{int(cfg.num_envs)} environments need about {need / 2**30:.1f} GiB for one "
+                                      f"training iteration, {free / 2**30:.1f} GiB are free on {cfg.device}; lower "
+                                      f"num_envs (or algo.window, or policy.hidden)")
+
+
 def build_policy(cfg: DictConfig, task) -> MLPPolicy:
     return MLPPolicy(task.obs_dim, list(cfg.policy.hidden), task.u_hover, cfg.policy.activation,
                      float(cfg.policy.out_init_scale)).to(device=task.device, dtype=task.dtype)
@@ -221,6 +258,7 @@ class Run:
 
     def __init__(self, cfg: DictConfig, out_dir: str | Path):
         validate_config(cfg)
+        check_memory(cfg)
         self.resume = None
         if cfg.resume is not None:                 # before anything is built: refuse a changed configuration
             self.resume = load_checkpoint(str(cfg.resume), "resume")

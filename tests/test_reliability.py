@@ -138,3 +138,33 @@ def test_sigterm_leaves_a_resumable_checkpoint_and_stray_tmp_files_go(tmp_path):
     assert ckpt["iteration"] >= 1
     assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))
     assert not (out / ".lock").exists()
+
+
+def test_torchrl_env_validates_what_comes_in():
+    from tensordict import TensorDict
+
+    from quadtorch.envs import QuadrotorHoverEnv
+    with pytest.raises(ConfigError, match="task_overrides.episode_step"):
+        QuadrotorHoverEnv(num_envs=2, task_overrides={"episode_step": 10})
+    env = QuadrotorHoverEnv(num_envs=2)
+    flip = torch.diag(torch.tensor([1.0, 1.0, -1.0])).expand(2, 3, 3)      # orthogonal, but a reflection
+    with pytest.raises(ValueError, match="det R"):
+        env.reset(TensorDict({"p": torch.tensor([[0.0, 0.0, 1.0]] * 2), "R": flip}, batch_size=[2]))
+    for bad in (torch.ones(2, 3, dtype=torch.bool), torch.ones(2, 1)):
+        with pytest.raises(ValueError, match="_reset"):
+            env.reset(TensorDict({"_reset": bad}, batch_size=[2]))
+    td = env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, batch_size=[2]))
+    assert td["observation"].shape == (2, 27)
+
+
+def test_a_run_too_large_for_memory_is_refused_with_the_estimate(tmp_path, monkeypatch):
+    import quadtorch.training as training
+    cfg = _cfg("num_envs=1000000", "iterations=1")
+    assert training.estimate_memory_bytes(cfg) > 100 * 2**30
+    with pytest.raises(ConfigError, match=r"num_envs: 1000000 environments need about \d+\.\d GiB"):
+        Run(cfg, tmp_path).train()
+    monkeypatch.setattr(training, "available_memory_bytes", lambda device: 2**30)
+    with pytest.raises(ConfigError, match="num_envs"):
+        Run(_cfg("num_envs=20000", "iterations=1"), tmp_path).train()
+    small = _cfg("num_envs=4", "iterations=1")
+    assert training.estimate_memory_bytes(small) < 0.01 * 2**30

@@ -41,6 +41,9 @@ class QuadrotorHoverEnv(EnvBase):
             if obs not in ("state", "features"):
                 raise ConfigError("obs", f"must be 'state' or 'features', got {obs!r}")
             task_cfg = as_container(group_config("task", "hover"))
+            unknown = sorted(set(task_overrides or {}) - set(task_cfg))
+            if unknown:
+                raise ConfigError(f"task_overrides.{unknown[0]}", f"not a task setting; the keys are {sorted(task_cfg)}")
             task_cfg.update(task_overrides or {})
             obs_cfg = group_config("obs", obs)
             delay = task_cfg.get("delay")
@@ -95,7 +98,11 @@ class QuadrotorHoverEnv(EnvBase):
         given = None
         if tensordict is not None:
             if "_reset" in tensordict.keys():
-                mask = tensordict.get("_reset").reshape(t.num_envs)
+                mask = tensordict.get("_reset")
+                if mask.dtype != torch.bool or mask.numel() != t.num_envs:
+                    raise ValueError(f"_reset: expected a bool mask of {t.num_envs} entries ([num_envs] or "
+                                     f"[num_envs, 1]), got {mask.dtype} of shape {list(mask.shape)}")
+                mask = mask.reshape(t.num_envs)
             if "p" in tensordict.keys() or "R" in tensordict.keys():
                 if "p" not in tensordict.keys() or "R" not in tensordict.keys():
                     raise ValueError("reset: a given state needs both 'p' and 'R'")

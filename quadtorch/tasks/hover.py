@@ -379,6 +379,8 @@ class HoverTask:
         eye = torch.eye(3, **t)
         if not bool(torch.allclose(R @ R.transpose(-1, -2), eye.expand_as(R), atol=1e-4)):
             raise ValueError("R: reset attitudes must be rotation matrices (R R^T = I)")
+        if not bool((torch.linalg.det(R) > 0).all()):
+            raise ValueError("R: reset attitudes must be rotations (det R = +1), not reflections")
         return self._initial_state(p, R, v, omega, torch.ones(n, 1, **t), torch.ones(n, 3, **t))
 
     def reset(self, mask: Tensor | None = None, state: TaskState | None = None, init: str | None = None) -> TaskState:
