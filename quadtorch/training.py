@@ -68,6 +68,9 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.get("time_limit_s") is not None and not float(cfg.time_limit_s) > 0:
         raise ConfigError("time_limit_s", f"must be a positive number of seconds or null, got {cfg.time_limit_s}")
     check_grad_mode(str(cfg.algo.grad), "algo.grad")
+    steps = OmegaConf.select(cfg, "distill.episode_steps", default=None)
+    if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
+        raise ConfigError("distill.episode_steps", f"must be a positive integer or null, got {steps!r}")
     if cfg.resume is not None and not Path(str(cfg.resume)).is_file():
         raise ConfigError("resume", f"no checkpoint at {cfg.resume!r}")
 
@@ -376,6 +379,8 @@ class Run:
         else:
             path = Path(str(tc.policy))
         opts = {} if dc.get("compile") is None else {"compile": bool(dc.compile)}
+        if dc.get("episode_steps") is not None:
+            opts["episode_steps"] = int(dc.episode_steps)
         task = self.make_task(num_envs=int(dc.num_envs), grad="none", seed=int(self.cfg.seed) + 4, init=str(dc.init),
                               **opts)
         teacher_fn = load_teacher(path, task)

@@ -45,3 +45,10 @@ def test_default_feature_training_reaches_its_documented_result(tmp_path):
     assert s["final_eval_return"] > -6.3, s
     assert s["crash_rate"] < 0.02 and s["crash_rate_10s"] < 0.1, s
     assert s["total_time_s"] > 0 and s["teacher_eval_return"] > -5.2, s
+
+
+def test_fault_injection_loses_no_data(tmp_path):
+    from quadtorch.bench.faults import main
+    report = main(["kills=2", f"out={tmp_path}"])
+    assert report["lost_data"] == 0
+    assert report["counts"].get("resumed exactly", 0) >= 3 and report["counts"].get("refused", 0) >= 6
