@@ -68,6 +68,12 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.get("time_limit_s") is not None and not float(cfg.time_limit_s) > 0:
         raise ConfigError("time_limit_s", f"must be a positive number of seconds or null, got {cfg.time_limit_s}")
     check_grad_mode(str(cfg.algo.grad), "algo.grad")
+    check_number_types(cfg)
+    if OmegaConf.select(cfg, "teacher.enabled", default=False):
+        for key in ("rounds", "epochs", "batch_size", "num_envs"):
+            v = cfg.distill[key]
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"distill.{key}", f"must be a positive integer, got {v!r}")
     steps = OmegaConf.select(cfg, "distill.episode_steps", default=None)
     if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
         raise ConfigError("distill.episode_steps", f"must be a positive integer or null, got {steps!r}")
@@ -110,6 +116,26 @@ def check_memory(cfg: DictConfig) -> None:
         raise ConfigError("num_envs", f"{int(cfg.num_envs)} environments need about {need / 2**30:.1f} GiB for one "
                                       f"training iteration, {free / 2**30:.1f} GiB are free on {cfg.device}; lower "
                                       f"num_envs (or algo.window, or policy.hidden)")
+
+
+def check_number_types(cfg: DictConfig) -> None:
+    """Every key that is a number in the project's own configuration (for this algorithm and
+    observation) must be a number here too, and an integer where it is one there: text such as
+    `algo.lr=fast` or `num_envs=1.5` fails naming the key instead of deep inside a constructor."""
+    from quadtorch.config import load_config
+    if cfg.algo.name not in ALGORITHMS or cfg.obs.type not in ("state", "features"):
+        return
+    ref = _flatten(OmegaConf.to_container(load_config([f"algo={cfg.algo.name}", f"obs={cfg.obs.type}"]),
+                                          resolve=False))
+    given = _flatten(OmegaConf.to_container(cfg, resolve=True))
+    for key, default in ref.items():
+        v = given.get(key)
+        if v is None or isinstance(default, bool) or not isinstance(default, (int, float)):
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(key, f"must be a number, got {v!r}")
+        if isinstance(default, int) and isinstance(v, float) and not v.is_integer():
+            raise ConfigError(key, f"must be an integer, got {v!r}")
 
 
 def build_policy(cfg: DictConfig, task) -> MLPPolicy:
@@ -366,7 +392,10 @@ class Run:
         self._curve_row("init", 0, self.evaluator.run(self.policy))      # the untrained feature policy
         if tc.get("policy") is None:
             t0 = time.perf_counter()
-            teacher_summary = Run(teacher_config(self.cfg), self.out / "teacher").train()
+            try:
+                teacher_summary = Run(teacher_config(self.cfg), self.out / "teacher").train()
+            except Interrupted as e:            # the feature run itself has nothing to resume from yet
+                raise Interrupted(e.signame, None, 0) from None
             path = self.out / "teacher" / "policy.pt"
             self.env_steps += int(teacher_summary["env_steps"])
             self.wall_time += float(teacher_summary["wall_time_s"])

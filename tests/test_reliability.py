@@ -168,3 +168,13 @@ def test_a_run_too_large_for_memory_is_refused_with_the_estimate(tmp_path, monke
         Run(_cfg("num_envs=20000", "iterations=1"), tmp_path).train()
     small = _cfg("num_envs=4", "iterations=1")
     assert training.estimate_memory_bytes(small) < 0.01 * 2**30
+
+
+@pytest.mark.parametrize("override,key", [
+    ("eval.num_envs=abc", "eval.num_envs"), ("algo.lr=fast", "algo.lr"), ("num_envs=1.5", "num_envs"),
+    ("algo=bptt obs=features distill.rounds=0", "distill.rounds"),
+])
+def test_text_or_fractions_where_numbers_belong_are_refused_by_name(tmp_path, override, key):
+    with pytest.raises(ConfigError) as e:
+        Run(load_config(FAST + ["iterations=1", "num_envs=2"] + override.split()), tmp_path).train()
+    assert str(e.value).startswith(key + ":"), str(e.value)

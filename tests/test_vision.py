@@ -19,7 +19,8 @@ FAST = ["compile=false", "progress=false", "eval.num_envs=16", "threads=2", "tas
         "eval.long_seconds=3.0"]
 TINY = ["algo=bptt", "obs=features", "num_envs=8", "iterations=2", "eval.every=1", "policy.hidden=[32,32]",
         "teacher.config.num_envs=8", "teacher.config.iterations=3", "teacher.config.policy.hidden=[32,32]",
-        "distill.num_envs=8", "distill.rounds=2", "distill.epochs=2", "distill.batch_size=64"]
+        "distill.num_envs=8", "distill.rounds=2", "distill.epochs=2", "distill.batch_size=64",
+        "distill.episode_steps=40", "task.episode_steps=60", "algo.window=30"]
 
 
 def _cfg(*overrides: str):

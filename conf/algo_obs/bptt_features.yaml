@@ -6,6 +6,9 @@
 #      values (5 frames of 7 features, last 3 actions);
 #   3. BPTT on features from the distilled policy (`iterations` below).
 # Training episodes come from a mix of the default and the throw distributions (task.init_mix).
+# DAgger and BPTT fly episodes longer than the 3 s evaluation (DAgger 10 s, BPTT 6 s in 3 s
+# windows): on 3 s episodes the student only ever learns the approach, and it then drifts around
+# the goal at hover (docs/results.md).
 num_envs: 100
 iterations: 100
 policy:
@@ -15,10 +18,12 @@ policy:
 algo:
   lr: 3.0e-4
   grad: lagged
+  window: 150               # BPTT window (3 s); the episodes go on across windows
   boundary:                 # auxiliary cost near the box faces (teacher and BPTT): braking before the ground
     weight: 10.0
 task:
   init: mix
+  episode_steps: 300        # 6 s training episodes of the BPTT stage
 pretrain:
   enabled: false
 teacher:
@@ -37,10 +42,14 @@ teacher:
     algo:
       lr: 1.0e-2
       grad: lagged
+      window: null          # whole episodes
+    task:
+      episode_steps: 150    # the 3 s episodes of the state recipe
     eval:
       every: 50
 distill:
-  num_envs: 256             # environments flying each DAgger round (one training episode each)
+  num_envs: 128             # environments flying each DAgger round (one episode each)
+  episode_steps: 500        # 10 s DAgger episodes (null: the task's): the student's own hover is labelled too
   init: mix                 # initial distribution of the DAgger episodes
   compile: false            # torch.compile the DAgger task's step (null: follow `compile`)
   rounds: 10
