@@ -252,7 +252,8 @@ def test_init_mix_validation(mix, key):
 
 
 def test_auto_reset_draws_from_the_mix():
-    task = make_task(64, grad="none", task_overrides={"init": "mix", "init_mix": {"throw": 1.0}, "episode_steps": 1})
+    task = make_task(64, grad="none", task_overrides={"init": "mix", "init_mix": {"throw": 1.0}, "episode_steps": 2})
+    task.step(task.u_hover.expand(64, 4).clone())
     out = task.step(task.u_hover.expand(64, 4).clone())
     assert out.truncated.any() or out.terminated.any()
     assert task.state.quad.v.std().item() > 1.0             # every fresh episode is a throw

@@ -63,13 +63,13 @@ def test_feature_run_end_to_end(feature_run):
     phases = [r.split(",")[0] for r in rows[1:]]
     assert phases == ["init", "distill", "distill", "bptt", "bptt"]
     steps = [int(r.split(",")[2]) for r in rows[1:]]
-    assert steps[0] == 0 and steps[1] == 3 * 8 * 150 + 8 * 150      # the teacher's samples count
+    assert steps[0] == 0 and steps[1] == 3 * 8 * 150 + 8 * 40       # the teacher's samples count (3 s episodes)
     assert steps == sorted(steps) and s["env_steps"] == steps[-1]
     for key in ("teacher_eval_return", "teacher_time_s", "distill_time_s", "distill_pairs", "bptt_time_s",
                 "eval_time_s", "compile_time_s", "total_time_s", "success_rate_throw", "crash_rate_throw",
                 "settle_time_median_s_throw"):
         assert key in s, key
-    assert s["distill_pairs"] == 2 * 8 * 150
+    assert s["distill_pairs"] == 2 * 8 * 40
     for name in ("teacher/policy.pt", "teacher/summary.json", "policy.pt", "trajectories_throw.png", "checkpoint.pt"):
         assert (out / name).stat().st_size > 0, name
     exported = torch.jit.load(str(out / "policy.pt"))
