@@ -259,10 +259,12 @@ class StopSignals:
     iteration (and write a checkpoint there); a second one stops at once."""
 
     requested: str | None = None
+    _depth = 0                   # a feature run's teacher is a run inside the run
 
     def __enter__(self):
         import signal
         import threading
+        StopSignals._depth += 1
         self._old = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -279,6 +281,9 @@ class StopSignals:
         import signal
         for sig, handler in self._old.items():
             signal.signal(sig, handler)
+        StopSignals._depth -= 1
+        if StopSignals._depth == 0:          # the next run in this process starts unstopped
+            StopSignals.requested = None
         return False
 
 

@@ -23,6 +23,9 @@ algo:
     weight: 10.0
 task:
   init: mix
+  init_mix:                 # DAgger and BPTT episodes: 3 in 4 from throws (the teacher keeps 1 in 2)
+    default: 0.25
+    throw: 0.75
   episode_steps: 300        # 6 s training episodes of the BPTT stage
 pretrain:
   enabled: false
@@ -45,6 +48,9 @@ teacher:
       window: null          # whole episodes
     task:
       episode_steps: 150    # the 3 s episodes of the state recipe
+      init_mix:
+        default: 0.5
+        throw: 0.5
     eval:
       every: 50
 distill:

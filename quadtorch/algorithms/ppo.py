@@ -316,10 +316,21 @@ class PPO:
     def state_dict(self) -> dict[str, Any]:
         # the episodes in flight: the task's state and the collector's carrier (the last observation,
         # the running episode reward), so that a resumed run continues them exactly
-        return {"actor": self.gaussian.state_dict(), "critic": self.critic.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                "task_rng": self.task.generator.get_state(), "task_state": self.task.state_snapshot(),
-                "carrier": self.collector._carrier.clone()}
+        state = {"actor": self.gaussian.state_dict(), "critic": self.critic.state_dict(),
+                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                 "task_rng": self.task.generator.get_state()}
+        carrier = self._carrier()
+        if carrier is not None:
+            state.update(task_state=self.task.state_snapshot(), carrier=carrier.clone())
+        return state
+
+    def _carrier(self) -> TensorDictBase | None:
+        """The collector's rollout state (torchrl names it ``_carrier``; ``_shuttle`` before 0.15)."""
+        for name in ("_carrier", "_shuttle"):
+            td = getattr(self.collector, name, None)
+            if td is not None:
+                return td
+        return None
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore networks, optimiser, schedule, the task generator and the episodes in flight."""
@@ -328,8 +339,9 @@ class PPO:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.task.generator.set_state(state["task_rng"])
-        if "task_state" in state and "carrier" in state:
+        carrier = self._carrier()
+        if "carrier" in state and carrier is not None:
             self.task.restore_state(state["task_state"])
-            self.collector._carrier.update(state["carrier"].to(self.collector._carrier.device))
-        else:                                   # a checkpoint of an earlier quadtorch
+            carrier.update(state["carrier"].to(carrier.device))
+        else:                                   # a checkpoint of an earlier quadtorch: new episodes
             self.collector.reset()
