@@ -39,8 +39,8 @@ def test_lagged_surrogate_matches_full_model_gradients(tmp_path):
 
 
 def test_default_feature_training_reaches_its_documented_result(tmp_path):
-    """``python train.py algo=bptt obs=features``: docs/results.md reports a final return of -6.22,
-    96.5% success and no crash on 10 s (the issue's return bar, -5.5, is missed)."""
+    """``python train.py algo=bptt obs=features``: docs/results.md reports a final return of -6.29,
+    99.6% success and no crash on 10 s (the issue's return bar, -5.5, is missed)."""
     s = _train(tmp_path, "features", "algo=bptt", "obs=features")
     assert s["final_eval_return"] > -6.3, s
     assert s["crash_rate"] < 0.02 and s["success_rate_10s"] >= 0.95 and s["crash_rate_10s"] <= 0.01, s

@@ -143,3 +143,14 @@ def test_evaluate_cli_from_throws_and_the_exported_contract(tmp_path):
     assert flown["observation"] == "state" and 0.0 <= flown["2s"]["success_rate"] <= 1.0
     with pytest.raises(SystemExit):
         evaluate.main([f"policy={tmp_path / 'checkpoint.pt'}"])
+
+
+def test_feature_run_resumes_its_bptt_stage_exactly(tmp_path):
+    """The BPTT stage of the recipe runs windows shorter than its episodes: a resumed run goes on with
+    the episodes in flight and ends where the uninterrupted one does."""
+    common = ["eval.every=1", "checkpoint_every=1", "algo.lr_decay_iterations=2", "eval.throw=false"]
+    full = Run(_cfg(*common, "iterations=2"), tmp_path / "full").train()
+    Run(_cfg(*common, "iterations=1"), tmp_path / "part").train()
+    res = Run(_cfg(*common, "iterations=2", f"resume={tmp_path / 'part' / 'checkpoint.pt'}"), tmp_path / "res").train()
+    assert res["final_eval_return"] == full["final_eval_return"]
+    assert res["env_steps"] == full["env_steps"] and res["distill_pairs"] == full["distill_pairs"]
