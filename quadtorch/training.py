@@ -10,6 +10,9 @@ from __future__ import annotations
 import csv
 import json
 import os
+import signal
+import socket
+import threading
 import time
 from functools import partial
 from pathlib import Path
@@ -91,7 +94,15 @@ def estimate_memory_bytes(cfg: DictConfig) -> int:
         window = int(cfg.algo.window) if cfg.algo.get("window") is not None else int(cfg.task.episode_steps)
         per_step = 2 * hidden + 256 + (1024 if str(cfg.algo.grad) == "full" else 0)
         return envs * window * per_step * width
-    return envs * int(cfg.algo.frames_per_env) * (2 * 82 + 64) * width
+    return envs * int(cfg.algo.frames_per_env) * (2 * _observation_size(cfg) + 64) * width
+
+
+def _observation_size(cfg: DictConfig) -> int:
+    """Values in the policy's observation, from the task settings (see ``HoverTask.obs_dim``)."""
+    t = cfg.task
+    if cfg.obs.type == "state":
+        return 15 + 4 * int(t.action_history)
+    return int(t.feature_frames) * len(t.features) * 2 + 4 * int(t.action_history)
 
 
 def available_memory_bytes(device: torch.device) -> int | None:
@@ -178,7 +189,6 @@ class RunLock:
     machine that no longer exists (a killed run) is taken over."""
 
     def __init__(self, folder: Path):
-        import socket
         self.path = folder / ".lock"
         self.me = f"{socket.gethostname()} {os.getpid()}"
         while True:
@@ -196,7 +206,6 @@ class RunLock:
             return
 
     def _stale(self) -> bool:
-        import socket
         try:
             host, pid = self.path.read_text().split()
         except (OSError, ValueError):
@@ -262,8 +271,6 @@ class StopSignals:
     _depth = 0                   # a feature run's teacher is a run inside the run
 
     def __enter__(self):
-        import signal
-        import threading
         StopSignals._depth += 1
         self._old = {}
         if threading.current_thread() is threading.main_thread():
@@ -272,13 +279,11 @@ class StopSignals:
         return self
 
     def _handle(self, signum, frame):
-        import signal
         if StopSignals.requested is not None:
             raise KeyboardInterrupt
         StopSignals.requested = signal.Signals(signum).name
 
     def __exit__(self, *exc):
-        import signal
         for sig, handler in self._old.items():
             signal.signal(sig, handler)
         StopSignals._depth -= 1

@@ -92,11 +92,17 @@ class BPTT:
         d = torch.cat((p - task.box_low, task.box_high - p), dim=-1)
         return task.dt * self.boundary_weight * (torch.relu(1.0 - d / self.boundary_margin) ** 2).sum(-1)
 
+    @property
+    def _continues_episodes(self) -> bool:
+        """The next window continues the episodes in flight (a window shorter than an episode, after
+        the first one) instead of starting fresh ones."""
+        return self.window < self.task.episode_steps and self._started
+
     def rollout(self, steps: int | None = None) -> Tensor:
         """Differentiable returns ``[N]`` of one window (the auxiliary boundary cost included)."""
         task = self.task
         steps = self.window if steps is None else steps
-        if self.window >= task.episode_steps or not self._started:
+        if not self._continues_episodes:
             task.reset()
         else:
             task.detach_()
@@ -160,7 +166,7 @@ class BPTT:
         state = {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
                  "scheduler": self.scheduler.state_dict(), "task_rng": self.task.generator.get_state(),
                  "started": self._started}
-        if self.window < self.task.episode_steps and self._started:   # episodes continue in the next window
+        if self._continues_episodes:            # the next window goes on with these episodes
             state["task_state"] = self.task.state_snapshot()
         return state
 

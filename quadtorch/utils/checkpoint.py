@@ -53,7 +53,7 @@ def remove_stray_tmp(folder: str | Path) -> list[Path]:
     for p in Path(folder).glob(".*.tmp"):
         p.unlink(missing_ok=True)
         removed.append(p)
-    for p in Path(folder).glob("*.tmp"):       # older runs wrote <name>.tmp
+    for p in Path(folder).glob("*.tmp"):       # curve.csv.tmp, summary.json.tmp and older checkpoints' <name>.tmp
         p.unlink(missing_ok=True)
         removed.append(p)
     return removed
