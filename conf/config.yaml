@@ -30,9 +30,9 @@ hydra:
   run:
     # run_id: process id and a random token, so that runs started in the same second (a shell
     # loop, a cluster array) never share a folder
-    dir: outputs/${algo.name}_${obs.type}/${now:%Y-%m-%d_%H-%M-%S}_${run_id:}
+    dir: outputs/${algo.name}_${obs.type}${task_suffix:${task.name}}/${now:%Y-%m-%d_%H-%M-%S}_${run_id:}
   sweep:
-    dir: multirun/${algo.name}_${obs.type}/${now:%Y-%m-%d_%H-%M-%S}_${run_id:}
+    dir: multirun/${algo.name}_${obs.type}${task_suffix:${task.name}}/${now:%Y-%m-%d_%H-%M-%S}_${run_id:}
     subdir: ${hydra.job.num}_seed${seed}
   job:
     chdir: false

@@ -1,6 +1,7 @@
 """Locate and compose the Hydra configuration (``conf/``) outside of ``train.py``."""
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -10,6 +11,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from quadtorch.errors import ConfigError
 
+_COMPOSED: dict[tuple[str, ...], dict] = {}
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
@@ -83,13 +85,19 @@ def as_container(cfg: Mapping[str, Any] | DictConfig) -> dict:
 
 
 def make_task(cfg: DictConfig, num_envs: int | None = None, grad: str | None = None, **kwargs):
-    """A :class:`~quadtorch.tasks.HoverTask` from a composed config."""
-    from quadtorch.tasks import HoverTask
+    """The task named by ``cfg.task.name`` (:mod:`quadtorch.tasks.registry`) from a composed config:
+    the one place a task is built (trainers, evaluation, the torchrl env, benchmarks and tests).
+
+    ``episode_steps``, ``init`` and ``randomize`` override those task settings; other keyword
+    arguments go to the task's constructor (``seed``, ``compile``, ``dynamic``, ``delay``)."""
+    from quadtorch.tasks import task_class
 
     task_cfg = as_container(cfg.task)
     for key in ("episode_steps", "init", "randomize"):   # task-config entries that callers may override
         if key in kwargs:
             task_cfg[key] = kwargs.pop(key)
+    if task_cfg.get("delay") is None:                   # configurations stored before task.delay: ${obs.delay}
+        task_cfg["delay"] = cfg.obs.delay
     options = dict(
         num_envs=int(cfg.num_envs if num_envs is None else num_envs),
         obs=cfg.obs.type,
@@ -97,8 +105,32 @@ def make_task(cfg: DictConfig, num_envs: int | None = None, grad: str | None = N
         device=resolve_device(cfg.device),
         dtype=resolve_dtype(cfg.dtype),
         seed=int(cfg.seed),
-        delay=task_cfg.get("delay") if task_cfg.get("delay") is not None else cfg.obs.delay,
         compile=bool(cfg.get("compile", False)),
     )
     options.update(kwargs)
-    return HoverTask(task_cfg, as_container(cfg.quadrotor), as_container(cfg.camera), **options)
+    cls = task_class(str(task_cfg.get("name", "hover")))
+    return cls(task_cfg, as_container(cfg.quadrotor), as_container(cfg.camera), **options)
+
+
+def compose_task(task: str = "hover", obs: str = "state", quadrotor: str = "example", camera: str = "example",
+                 num_envs: int = 1, task_overrides: Mapping[str, Any] | None = None,
+                 quad_overrides: Mapping[str, Any] | None = None, cam_overrides: Mapping[str, Any] | None = None,
+                 overrides: Iterable[str] = (), **kwargs):
+    """A task from the config groups by name (``conf/task/<task>.yaml`` and so on), for code that has
+    no composed config (the torchrl env, benchmarks, tests): composes them and calls :func:`make_task`.
+
+    ``*_overrides`` replace top-level keys of the group (a misspelled key is refused naming it);
+    ``overrides`` are Hydra overrides of the whole config."""
+    key = (f"task={task}", f"obs={obs}", f"quadrotor={quadrotor}", f"camera={camera}", *overrides)
+    if key not in _COMPOSED:                             # composing takes about 0.1 s; tests build hundreds of tasks
+        _COMPOSED[key] = OmegaConf.to_container(load_config(list(key)), resolve=True)
+    cfg = OmegaConf.create(copy.deepcopy(_COMPOSED[key]))
+    for group, extra in (("task", task_overrides), ("quadrotor", quad_overrides), ("camera", cam_overrides)):
+        if not extra:
+            continue
+        node = cfg[group]
+        unknown = sorted(set(extra) - set(node.keys()))
+        if unknown:
+            raise ConfigError(f"{group}_overrides.{unknown[0]}", f"not a {group} setting; the keys are {sorted(node.keys())}")
+        cfg[group] = OmegaConf.create({**as_container(node), **dict(extra)})
+    return make_task(cfg, num_envs=num_envs, **kwargs)

@@ -27,6 +27,7 @@ from quadtorch.errors import ConfigError
 from quadtorch.evaluation import EvalResult, Evaluator
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
 from quadtorch.policies import MLPPolicy, export_policy
+from quadtorch.tasks import task_names
 from quadtorch.utils.checkpoint import load_checkpoint, remove_stray_tmp, save_checkpoint
 
 CURVE_COLUMNS = ("phase", "iteration", "env_steps", "wall_time_s", "eval_return", "success_rate")
@@ -136,7 +137,8 @@ def check_number_types(cfg: DictConfig) -> None:
     from quadtorch.config import load_config
     if cfg.algo.name not in ALGORITHMS or cfg.obs.type not in ("state", "features"):
         return
-    ref = _flatten(OmegaConf.to_container(load_config([f"algo={cfg.algo.name}", f"obs={cfg.obs.type}"]),
+    task = [f"task={cfg.task.name}"] if str(cfg.task.get("name")) in task_names() else []
+    ref = _flatten(OmegaConf.to_container(load_config([f"algo={cfg.algo.name}", f"obs={cfg.obs.type}", *task]),
                                           resolve=False))
     given = _flatten(OmegaConf.to_container(cfg, resolve=True))
     for key, default in ref.items():
@@ -177,10 +179,13 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
 
 
 def register_resolvers() -> None:
-    """``${run_id:}``: this process's id and a random token (one value per process)."""
+    """``${run_id:}``: this process's id and a random token (one value per process);
+    ``${task_suffix:${task.name}}``: ``_<name>`` in run folder names, nothing for the hover task."""
     if not OmegaConf.has_resolver("run_id"):
         token = f"{os.getpid()}-{os.urandom(2).hex()}"
         OmegaConf.register_new_resolver("run_id", lambda: token)
+    if not OmegaConf.has_resolver("task_suffix"):      # run folders: bptt_state (hover), bptt_state_track, ...
+        OmegaConf.register_new_resolver("task_suffix", lambda name: "" if name == "hover" else f"_{name}")
 
 
 class RunLock:
@@ -574,6 +579,8 @@ class Run:
             "eval_return_10s": long.mean_return, "success_rate_10s": long.success_rate,
             "crash_rate_10s": long.crash_rate, "final_position_error_10s": long.final_position_error,
             "best_eval_return": max(r["eval_return"] for r in self.curve),
+            **({"task": self.task.name, **{k: v for k, v in {**res.metrics(), **long.metrics("_10s")}.items()
+                                           if k.startswith("tracking_")}} if self.task.moving_target else {}),
             **({} if throw is None else throw.metrics("_throw")),
             **self.pretrain_info,
         }

@@ -11,7 +11,7 @@ import math
 import pytest
 import torch
 
-from quadtorch.config import as_container, group_config
+from quadtorch.config import as_container, compose_task, group_config, load_config
 from quadtorch.dynamics import QuadrotorParams, QuadState
 from quadtorch.tasks import HoverTask
 
@@ -24,8 +24,8 @@ _CFG_CACHE: dict[tuple[str, str], dict] = {}
 def load_group(group: str, name: str) -> dict:
     """A fresh (deep-copied) plain dict of ``conf/<group>/<name>.yaml``."""
     key = (group, name)
-    if key not in _CFG_CACHE:
-        _CFG_CACHE[key] = as_container(group_config(group, name))
+    if key not in _CFG_CACHE:            # a task config interpolates the observation's delay: compose it
+        _CFG_CACHE[key] = as_container(load_config([f"task={name}"]).task if group == "task" else group_config(group, name))
     return copy.deepcopy(_CFG_CACHE[key])
 
 
@@ -47,19 +47,13 @@ def cam_cfg() -> dict:
 def make_task(num_envs: int = 2, obs: str = "state", grad: str = "simple", dtype=torch.float32,
               delay: float | None = None, randomize: bool = False, seed: int = 0,
               task_overrides: dict | None = None, quad_overrides: dict | None = None,
-              cam_overrides: dict | None = None, device: str | torch.device = "cpu", compile: bool = False
-              ) -> HoverTask:
-    """A :class:`HoverTask` from the YAML configs (eager unless ``compile``)."""
-    task_cfg = load_group("task", "hover")
-    task_cfg.update(task_overrides or {})
-    quad_cfg = load_group("quadrotor", "example")
-    quad_cfg.update(quad_overrides or {})
-    cam_cfg = load_group("camera", "example")
-    cam_cfg.update(cam_overrides or {})
-    if delay is None:
-        delay = float(group_config("obs", obs).delay)
-    return HoverTask(task_cfg, quad_cfg, cam_cfg, num_envs, obs=obs, grad=grad, dtype=dtype, delay=delay,
-                     randomize=randomize, seed=seed, device=device, compile=compile)
+              cam_overrides: dict | None = None, device: str | torch.device = "cpu", compile: bool = False,
+              task: str = "hover") -> HoverTask:
+    """A task from the YAML configs through the library's one construction path (eager unless ``compile``)."""
+    extra = {} if delay is None else {"delay": delay}
+    return compose_task(task, obs, num_envs=num_envs, task_overrides=task_overrides, quad_overrides=quad_overrides,
+                        cam_overrides=cam_overrides, grad=grad, dtype=dtype, randomize=randomize, seed=seed,
+                        device=device, compile=compile, **extra)
 
 
 @pytest.fixture

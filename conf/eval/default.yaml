@@ -11,6 +11,7 @@ throw: true           # at the end, also fly long_seconds from the throw distrib
                       # real-world test): *_throw in summary.json, trajectories_throw.png
 long_every_eval: false # also run the long evaluation at every evaluation (else only at the end)
 plot_envs: 16          # trajectories drawn in the plots
+tracking_tol: 0.2      # tasks with a moving target: tracking_share is the share of steps within this (m)
 success:               # success: no crash and, at the end of the episode, all of
   position_tol: 0.3    #   |p - goal| below this (m); the +-5% thrust randomisation leaves a
                        #   memoryless policy a steady height offset of up to ~0.25 m

@@ -3,7 +3,7 @@ name: hover
 dt: 0.02                 # policy period, s (50 Hz)
 sim_dt: 0.001            # full-model integration step, s (1 kHz)
 episode_steps: 150       # training episode, 3 s
-delay: null              # command delay in s; null takes obs.delay (0.03 state, 0.05 features)
+delay: ${obs.delay}      # command delay in s: the observation's (0.03 state, 0.05 features)
 randomize: true          # per-episode domain randomisation of thrust and drag
 randomization:
   thrust_scale: [0.95, 1.05]

@@ -31,7 +31,7 @@ import time
 
 import torch
 
-from quadtorch.config import as_container, group_config, resolve_device
+from quadtorch.config import compose_task, resolve_device
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask
@@ -102,10 +102,8 @@ class PeakMemory:
 
 def make_task(envs: int, mode: str, device: torch.device, dtype: torch.dtype, compile: bool, seed: int = 0,
               dynamic: bool = False) -> HoverTask:
-    return HoverTask(as_container(group_config("task", "hover")), as_container(group_config("quadrotor", "example")),
-                     as_container(group_config("camera", "example")), num_envs=envs, obs="state", grad=GRAD[mode],
-                     device=device, dtype=dtype, seed=seed, delay=float(group_config("obs", "state").delay),
-                     compile=compile, dynamic=dynamic)
+    return compose_task("hover", "state", num_envs=envs, grad=GRAD[mode], device=device, dtype=dtype, seed=seed,
+                        compile=compile, dynamic=dynamic)
 
 
 def make_rollout(task: HoverTask, policy: MLPPolicy | None, mode: str, steps: int):

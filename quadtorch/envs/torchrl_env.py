@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from quadtorch.config import as_container, group_config, load_config, make_task, resolve_device, resolve_dtype
+from quadtorch.config import compose_task, load_config, make_task, resolve_device, resolve_dtype
 from quadtorch.errors import ConfigError
 from quadtorch.tasks import HoverTask, TaskState
 
@@ -20,7 +20,8 @@ class QuadrotorHoverEnv(EnvBase):
     Keys: ``"observation"`` (``[N, 27]`` state or ``[N, 82]`` features), ``"action"``
     (``[c, wx, wy, wz]`` in physical units, bounded at the task limits), ``"reward"`` (``[N, 1]``,
     ``dt r_t``, its sum over an episode is the return), ``"terminated"`` (crash), ``"truncated"``
-    (episode length), ``"done"`` and the physical state ``"p"``, ``"R"``, ``"v"``, ``"omega"``.
+    (episode length), ``"done"`` and the physical state ``"p"``, ``"R"``, ``"v"``, ``"omega"``. ``name``
+    picks the task by its registered name (``task.name``; the hover task by default).
 
     With ``grad="simple"``, ``"lagged"`` or ``"full"`` the reward and the next observation keep their autograd
     history: gradients flow from rewards through :meth:`step` back to the actions, so a BPTT loop
@@ -34,23 +35,15 @@ class QuadrotorHoverEnv(EnvBase):
     def __init__(self, num_envs: int = 1, obs: str = "state", grad: str = "simple", device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32, seed: int = 0, randomize: bool = True,
                  task: HoverTask | None = None, quadrotor: str = "example", camera: str = "example",
-                 task_overrides: dict[str, Any] | None = None, compile: bool = False):
+                 task_overrides: dict[str, Any] | None = None, compile: bool = False, name: str = "hover"):
         if task is None:
             if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
                 raise ConfigError("num_envs", f"must be a positive integer, got {num_envs!r}")
             if obs not in ("state", "features"):
                 raise ConfigError("obs", f"must be 'state' or 'features', got {obs!r}")
-            task_cfg = as_container(group_config("task", "hover"))
-            unknown = sorted(set(task_overrides or {}) - set(task_cfg))
-            if unknown:
-                raise ConfigError(f"task_overrides.{unknown[0]}", f"not a task setting; the keys are {sorted(task_cfg)}")
-            task_cfg.update(task_overrides or {})
-            obs_cfg = group_config("obs", obs)
-            delay = task_cfg.get("delay")
-            task = HoverTask(task_cfg, as_container(group_config("quadrotor", quadrotor)),
-                             as_container(group_config("camera", camera)), num_envs=num_envs, obs=obs, grad=grad,
-                             device=resolve_device(device), dtype=resolve_dtype(dtype), seed=seed,
-                             delay=obs_cfg.delay if delay is None else delay, randomize=randomize, compile=compile)
+            task = compose_task(name, obs, quadrotor, camera, num_envs=num_envs, task_overrides=task_overrides,
+                                grad=grad, device=resolve_device(device), dtype=resolve_dtype(dtype), seed=seed,
+                                randomize=randomize, compile=compile)
         self.task = task
         super().__init__(device=task.device, batch_size=torch.Size([task.num_envs]))
         self._make_specs()

@@ -29,6 +29,10 @@ class EvalResult:
     crashed: Tensor = field(repr=False)        # [N] bool
     settle_time: Tensor = field(repr=False, default=None)  # [N] s until stable to the end (inf: never)
     wall_time_s: float = 0.0
+    targets: Tensor | None = field(repr=False, default=None)  # [T + 1, n_plot, 3] target positions (plots)
+    tracking: bool = False          # the task's target moves: report tracking error metrics
+    tracking_rmse: float = float("nan")    # RMS over the episode of |p - target| (mean over episodes), m
+    tracking_share: float = float("nan")   # share of the steps within eval.tracking_tol of the target
 
     @property
     def settled_rate(self) -> float:
@@ -41,7 +45,9 @@ class EvalResult:
         return float(torch.quantile(ok.double(), q)) if ok.numel() else float("nan")
 
     def metrics(self, suffix: str = "") -> dict[str, float]:
-        return {
+        tracking = {f"tracking_rmse{suffix}": self.tracking_rmse,
+                    f"tracking_share{suffix}": self.tracking_share} if self.tracking else {}
+        return {**tracking,
             f"eval_return{suffix}": self.mean_return,
             f"success_rate{suffix}": self.success_rate,
             f"crash_rate{suffix}": self.crash_rate,
@@ -73,7 +79,10 @@ class Evaluator:
     position error, speed and tilt below the configured tolerances) is defined in
     ``conf/eval/default.yaml``. The time to stable of an episode is the time from which position
     error and speed stay below those tolerances until its end (``inf`` if they never do);
-    ``eval.init=throw`` measures recovery from the throw distribution.
+    ``eval.init=throw`` measures recovery from the throw distribution. Errors are measured against
+    the task's target (:meth:`~quadtorch.tasks.HoverTask.target_errors`: the goal when hovering, the
+    reference when tracking); a task with a moving target also gets the tracking RMSE and the share
+    of the steps within ``eval.tracking_tol`` of it (a crashed episode is outside from its crash on).
     """
 
     def __init__(self, eval_cfg: Mapping[str, Any], make_task: Callable[..., HoverTask]):
@@ -93,6 +102,7 @@ class Evaluator:
         self.velocity_tol = float(s["velocity_tol"])
         self.cos_tilt_tol = math.cos(math.radians(float(s["tilt_tol_deg"])))
         self.plot_envs = int(eval_cfg.get("plot_envs", 16))
+        self.tracking_tol = float(eval_cfg.get("tracking_tol", 0.2))
 
     def task(self, seconds: float) -> HoverTask:
         """The evaluation task (one for every episode length: its length is a tensor, no recompile)."""
@@ -134,21 +144,26 @@ class Evaluator:
         ret = torch.zeros(n, dtype=task.dtype, device=task.device)
         k = min(self.plot_envs, n)
         positions = [task.state.quad.p[:k].clone()]
-        err = [(task.state.quad.p - task.goal).norm(dim=-1)]
-        speed = [task.state.quad.v.norm(dim=-1)]
+        targets = [task.target_positions(task.state)[:k].clone()]
+        e, sp = task.target_errors(task.state)
+        err, speed, inside = [e], [sp], [e < self.tracking_tol]
         for _ in range(T):
-            out = task.step(policy(obs), auto_reset=False)
+            out = task.step(policy(obs), auto_reset=False)     # no reset: task.state is the state reached
             ret = ret + torch.where(alive, out.reward, torch.zeros_like(out.reward))
             alive = alive & ~out.terminated
             obs = out.obs
+            e, sp = task.target_errors(task.state)
             positions.append(torch.where(alive[:k, None], out.next_quad.p[:k], positions[-1]))
-            err.append(torch.where(alive, (out.next_quad.p - task.goal).norm(dim=-1), err[-1]))
-            speed.append(torch.where(alive, out.next_quad.v.norm(dim=-1), speed[-1]))
+            targets.append(task.target_positions(task.state)[:k])
+            err.append(torch.where(alive, e, err[-1]))
+            speed.append(torch.where(alive, sp, speed[-1]))
+            inside.append(alive & (e < self.tracking_tol))
         q = task.state.quad
-        success = alive & ((q.p - task.goal).norm(dim=-1) < self.position_tol) & \
-            (q.v.norm(dim=-1) < self.velocity_tol) & (q.R[:, 2, 2] > self.cos_tilt_tol)
+        success = alive & (err[-1] < self.position_tol) & (speed[-1] < self.velocity_tol) & \
+            (q.R[:, 2, 2] > self.cos_tilt_tol)
         err_t = torch.stack(err)
         settle = settle_times(err_t, torch.stack(speed), ~alive, self.position_tol, self.velocity_tol, task.dt)
+        tracking = bool(task.moving_target)
         return EvalResult(
             mean_return=float(ret.mean()),
             success_rate=float(success.float().mean()),
@@ -160,4 +175,8 @@ class Evaluator:
             crashed=(~alive).cpu(),
             settle_time=settle.cpu(),
             wall_time_s=time.perf_counter() - start,
+            targets=torch.stack(targets).cpu(),
+            tracking=tracking,
+            tracking_rmse=float(err_t.square().mean(0).sqrt().mean()),
+            tracking_share=float(torch.stack(inside).float().mean()),
         )

@@ -31,16 +31,24 @@ def trajectory_figure(result: EvalResult, goal: Sequence[float], dt: float, titl
         ax3.scatter(pos[0, i, 0], pos[0, i, 1], pos[0, i, 2], color="k", s=6)
         ax2.plot(pos[:, i, 0], pos[:, i, 1], color=color, lw=0.8, alpha=0.8)
         ax2.scatter(pos[0, i, 0], pos[0, i, 1], color="k", s=6)
-    ax3.scatter(*goal, color="tab:green", marker="*", s=120)
+    moving = result.tracking and result.targets is not None
+    if moving:                                         # the reference of every plotted episode, dashed
+        ref = result.targets.numpy()
+        for i in range(k):
+            ax3.plot(ref[:, i, 0], ref[:, i, 1], ref[:, i, 2], color="tab:green", lw=0.8, ls="--", alpha=0.7)
+            ax2.plot(ref[:, i, 0], ref[:, i, 1], color="tab:green", lw=0.8, ls="--", alpha=0.7)
+    else:
+        ax3.scatter(*goal, color="tab:green", marker="*", s=120)
     ax3.set_xlabel("x [m]"); ax3.set_ylabel("y [m]"); ax3.set_zlabel("z [m]")
-    ax3.set_title("trajectories (red: crashed)")
-    ax2.scatter(goal[0], goal[1], color="tab:green", marker="*", s=120, zorder=5)
+    ax3.set_title("trajectories (red: crashed" + (", green: reference)" if moving else ")"))
+    if not moving:
+        ax2.scatter(goal[0], goal[1], color="tab:green", marker="*", s=120, zorder=5)
     ax2.set_xlabel("x [m]"); ax2.set_ylabel("y [m]"); ax2.set_aspect("equal", adjustable="datalim")
     ax2.set_title("top-down")
     ax1.plot(t, err, color="tab:blue", lw=0.3, alpha=0.15)
     ax1.plot(t, np.median(err, axis=1), color="k", lw=2, label="median")
     ax1.plot(t, np.percentile(err, 90, axis=1), color="k", lw=1, ls="--", label="90th percentile")
-    ax1.set_yscale("log"); ax1.set_xlabel("time [s]"); ax1.set_ylabel("|p - p_des| [m]")
+    ax1.set_yscale("log"); ax1.set_xlabel("time [s]"); ax1.set_ylabel("|p - p_ref| [m]" if moving else "|p - p_des| [m]")
     ax1.set_title(f"position error, {err.shape[1]} episodes")
     ax1.legend(loc="upper right")
     if settle is not None:

@@ -20,6 +20,7 @@ from quadtorch.dynamics.model import check_grad_mode
 from quadtorch.dynamics.params import rate_loop_spectral_radius
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.sensors import DoubleSphereCamera
+from quadtorch.tasks.registry import register_task
 from quadtorch.tasks.reward import HoverReward
 from quadtorch.utils.rotations import euler_zyx_to_matrix
 
@@ -42,6 +43,7 @@ class TaskState(NamedTuple):
     t: Tensor             # [N] steps since the episode began
     thrust_scale: Tensor  # [N, 1]
     drag_scale: Tensor    # [N, 3]
+    ref: Tensor           # [N, K] per-episode parameters of the task's target (hover: K = 0; track: the reference)
 
 
 class StepOutput(NamedTuple):
@@ -134,6 +136,13 @@ def _map_state(fn, state: TaskState, *others: TaskState) -> TaskState:
     return TaskState(quad, *rest)
 
 
+def merge_states(mask: Tensor, new: TaskState, old: TaskState) -> TaskState:
+    """Row-wise ``where(mask, new, old)`` over every tensor of a :class:`TaskState`."""
+    def pick(a: Tensor, b: Tensor) -> Tensor:
+        return torch.where(mask.reshape(mask.shape[0], *([1] * (a.dim() - 1))), a, b)
+    return _map_state(pick, new, old)
+
+
 def _floats(cfg: Mapping[str, Any], key: str, length: int, prefix: str = "task") -> list[float]:
     try:
         vals = [float(x) for x in cfg[key]]
@@ -144,6 +153,7 @@ def _floats(cfg: Mapping[str, Any], key: str, length: int, prefix: str = "task")
     return vals
 
 
+@register_task("hover")
 class HoverTask:
     """Batched hover task on the full quadrotor model.
 
@@ -162,6 +172,8 @@ class HoverTask:
         dynamic: ``torch.compile``'s ``dynamic``: ``False`` specialises on ``num_envs`` (fastest),
             ``True`` compiles one kernel for every batch size (benchmarks over many sizes).
     """
+
+    moving_target = False        # the target is the fixed goal (evaluation: no tracking metrics)
 
     def __init__(self, task_cfg: Mapping[str, Any], quad_cfg: Mapping[str, Any], camera_cfg: Mapping[str, Any] | None,
                  num_envs: int, obs: str = "state", grad: str = "simple", device: str | torch.device = "cpu",
@@ -258,10 +270,11 @@ class HoverTask:
         else:
             self.camera = DoubleSphereCamera.from_config(camera_cfg, device=self.device, dtype=dtype) \
                 if camera_cfg is not None else None
+        target_dim = self.target_observation_scale(privileged=obs == "state")[0].numel()
         if obs == "state":
-            self.obs_dim = 3 + 9 + 3 + 4 * self.n_actions_obs
+            self.obs_dim = 3 + 9 + 3 + target_dim + 4 * self.n_actions_obs
         else:
-            self.obs_dim = self.n_frames * self.feature_points.shape[0] * 2 + 4 * self.n_actions_obs
+            self.obs_dim = self.n_frames * self.feature_points.shape[0] * 2 + target_dim + 4 * self.n_actions_obs
 
         for key in ("feature_history", "feature_difference_gain"):
             if key not in task_cfg:
@@ -312,7 +325,8 @@ class HoverTask:
 
     # ------------------------------------------------------------------ reset
     def _draw_noise(self, n: int, init: str) -> tuple[Tensor, Tensor]:
-        width = _N_UNIFORM + (1 if init == "mix" else 0)   # the pure distributions keep their random stream
+        # the pure distributions keep their random stream; a task's reference draws the last columns
+        width = _N_UNIFORM + (1 if init == "mix" else 0) + self.reference_noise_dim
         u = torch.rand(n, width, generator=self.generator, device=self.device, dtype=self.dtype)
         g = torch.randn(n, _N_NORMAL, generator=self.generator, device=self.device, dtype=self.dtype)
         return u, g
@@ -324,12 +338,13 @@ class HoverTask:
         margin, tilt, vel_std, omega_std = dist.parameters(uniform)
         lo = self.box_low + margin
         hi = self.box_high - margin
-        p = lo + (hi - lo) * uniform[:, 0:3]
+        ref = self.draw_reference(uniform[:, uniform.shape[1] - self.reference_noise_dim:])
+        p = self.start_position(lo + (hi - lo) * uniform[:, 0:3], uniform[:, 0:3], ref)
         yaw = math.pi * (2.0 * uniform[:, 3] - 1.0)
         pitch = tilt * math.pi * (2.0 * uniform[:, 4] - 1.0)
         roll = tilt * math.pi * (2.0 * uniform[:, 5] - 1.0)
         R = euler_zyx_to_matrix(yaw, pitch, roll)
-        v = vel_std * normal[:, 0:3]
+        v = self.start_velocity(vel_std * normal[:, 0:3], ref)
         omega = omega_std * normal[:, 3:6]
         if self.randomize:
             tlo, thi = self.thrust_range
@@ -339,9 +354,25 @@ class HoverTask:
         else:
             thrust_scale = torch.ones(n, 1, **t)
             drag_scale = torch.ones(n, 3, **t)
-        return self._initial_state(p, R, v, omega, thrust_scale, drag_scale)
+        return self._initial_state(p, R, v, omega, thrust_scale, drag_scale, ref)
 
-    def _initial_state(self, p, R, v, omega, thrust_scale, drag_scale) -> TaskState:
+    # the start of an episode, where a task's target shapes it (hover: the box, at rest)
+    reference_noise_dim = 0      # uniform numbers per reset that draw_reference takes (the last columns)
+
+    def draw_reference(self, uniform: Tensor) -> Tensor:
+        """Per-episode target parameters ``[N, K]`` (``TaskState.ref``) from uniform noise; hover: none."""
+        return uniform.new_zeros(uniform.shape[0], 0)
+
+    def start_position(self, p_box: Tensor, uniform: Tensor, ref: Tensor) -> Tensor:
+        """Initial position from ``p_box`` (uniform in the box shrunk by the margin) or the unit
+        ``uniform`` ``[N, 3]`` it was drawn from; hover: ``p_box``."""
+        return p_box
+
+    def start_velocity(self, v_noise: Tensor, ref: Tensor) -> Tensor:
+        """Initial velocity from the distribution's noise; hover: the noise."""
+        return v_noise
+
+    def _initial_state(self, p, R, v, omega, thrust_scale, drag_scale, ref: Tensor | None = None) -> TaskState:
         n = p.shape[0]
         t = dict(device=self.device, dtype=self.dtype)
         motor = torch.full((n, 4), self.params.hover_motor_speed, **t)
@@ -352,8 +383,10 @@ class HoverTask:
             features = frame.unsqueeze(1).expand(n, self.n_frames, *frame.shape[1:]).clone()
         else:
             features = torch.zeros(n, 0, self.feature_points.shape[0], 2, **t)
+        if ref is None:
+            ref = torch.zeros(n, 0, **t)
         return TaskState(quad, u_hist, features, torch.zeros(n, dtype=torch.long, device=self.device),
-                         thrust_scale, drag_scale)
+                         thrust_scale, drag_scale, ref)
 
     def sample_initial(self, n: int | None = None, init: str | None = None) -> TaskState:
         """Draw ``n`` initial states from the ``init`` distribution (default: the task's)."""
@@ -418,14 +451,27 @@ class HoverTask:
             return self.raw_state_observation(state)
         n = state.t.shape[0]
         actions = state.u_hist[:, : self.n_actions_obs].reshape(n, -1)
-        return torch.cat((state.features.reshape(n, -1), actions), dim=-1)
+        return torch.cat((state.features.reshape(n, -1), self.target_observation(state, privileged=False), actions),
+                         dim=-1)
 
     def raw_state_observation(self, state: TaskState) -> Tensor:
         """The state task's unscaled observation ``[p, vec(R), v, last actions]`` in any obs mode
         (what a state-based teacher policy flies on, see :mod:`quadtorch.algorithms.distill`)."""
         n = state.t.shape[0]
         q = state.quad
-        return torch.cat((q.p, q.R.reshape(n, 9), q.v, state.u_hist[:, : self.n_actions_obs].reshape(n, -1)), dim=-1)
+        return torch.cat((q.p, q.R.reshape(n, 9), q.v, self.target_observation(state, privileged=True),
+                          state.u_hist[:, : self.n_actions_obs].reshape(n, -1)), dim=-1)
+
+    def target_observation(self, state: TaskState, privileged: bool) -> Tensor:
+        """The task's view of its target ``[N, K]``, placed before the last actions in both
+        observations (``privileged``: the state observation, else the feature one). Hover: nothing,
+        the goal is fixed; a tracking task shows the reference relative to the vehicle."""
+        return state.quad.p.new_zeros(state.quad.p.shape[0], 0)
+
+    def target_observation_scale(self, privileged: bool) -> tuple[Tensor, Tensor]:
+        """``(scale, offset)`` of :meth:`target_observation` into the policy's observation."""
+        empty = torch.zeros(0, device=self.device, dtype=self.dtype)
+        return empty, empty
 
     def observation_affine(self) -> tuple[Tensor, Tensor]:
         """``(scale, offset)`` with ``observation = raw * scale + offset``, each ``[obs_dim]``.
@@ -445,6 +491,9 @@ class HoverTask:
             n_feat = self.n_frames * self.feature_points.shape[0] * 2
             parts_s.append(torch.ones(n_feat, **t))
             parts_o.append(torch.zeros(n_feat, **t))
+        target_scale, target_offset = self.target_observation_scale(privileged=self.obs_mode == "state")
+        parts_s.append(target_scale)
+        parts_o.append(target_offset)
         parts_s += [a_scale] * self.n_actions_obs
         parts_o += [a_offset] * self.n_actions_obs
         return torch.cat(parts_s), torch.cat(parts_o)
@@ -485,6 +534,26 @@ class HoverTask:
         n = q.p.shape[0]
         return torch.cat((self.scale_position(q.p), q.R.reshape(n, 9), q.v / self.v_bound), dim=-1)
 
+    # ------------------------------------------------------------------ target
+    def target(self, t: Tensor, ref: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Where the vehicle should be at step ``t`` ``[N]`` of its episode: ``(position, velocity)``
+        (broadcastable to ``[N, 3]``; velocity ``None``: at rest). Hover: the fixed goal; a task with a
+        moving target (:mod:`quadtorch.tasks.track`) overrides it, reading its per-episode ``ref``."""
+        return self.goal, None
+
+    def target_errors(self, state: TaskState) -> tuple[Tensor, Tensor]:
+        """Distance to the target position and speed relative to the target velocity, ``[N]`` each
+        (what evaluation success and the time to stable are measured on)."""
+        p_target, v_target = self.target(state.t, state.ref)
+        q = state.quad
+        v_err = q.v if v_target is None else q.v - v_target
+        return (q.p - p_target).norm(dim=-1), v_err.norm(dim=-1)
+
+    def target_positions(self, state: TaskState) -> Tensor:
+        """Target position of every environment ``[N, 3]`` (plots)."""
+        p_target, _ = self.target(state.t, state.ref)
+        return p_target.expand_as(state.quad.p)
+
     # ------------------------------------------------------------------ step
     def clip_action(self, action: Tensor) -> Tensor:
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
@@ -508,7 +577,9 @@ class HoverTask:
         t_next = state.t + 1
         truncated = (t_next >= self._episode_len) & ~terminated
 
-        rate = self.reward_fn.rate(quad.p, quad.v, quad.omega, u, u_prev, self.goal, self.u_hover)
+        p_target, v_target = self.target(t_next, state.ref)
+        v_err = quad.v if v_target is None else quad.v - v_target
+        rate = self.reward_fn.rate(quad.p, v_err, quad.omega, u, u_prev, p_target, self.u_hover)
         rate = torch.where(finite, rate, torch.zeros_like(rate))
         reward = self.dt * rate
         if self.reward_fn.crash_penalty:
@@ -520,7 +591,7 @@ class HoverTask:
             features = torch.cat((frame.unsqueeze(1), state.features[:, :-1]), dim=1)
         else:
             features = state.features
-        nxt = TaskState(quad, hist, features, t_next, state.thrust_scale, state.drag_scale)
+        nxt = TaskState(quad, hist, features, t_next, state.thrust_scale, state.drag_scale, state.ref)
         if noise is not None:
             fresh = self._reset_from_noise(noise[0], noise[1], self.init_distributions[self.init])
             done = terminated | truncated
@@ -555,13 +626,14 @@ class HoverTask:
     def restore_state(self, state: TaskState) -> None:
         """Continue from a :meth:`state_snapshot` (moved to this task's device and dtype)."""
         ref = self.state
+        if len(state) < len(TaskState._fields):      # a snapshot of before the task's ``ref`` field (hover: empty)
+            state = TaskState(*state, ref=ref.ref)
         self.state = _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
 
     def detach_(self) -> None:
         """Cut the autograd history of the current state (start of a new training window)."""
         s = self.state
-        self.state = TaskState(s.quad.detach(), s.u_hist.detach(), s.features.detach(), s.t, s.thrust_scale,
-                               s.drag_scale)
+        self.state = s._replace(quad=s.quad.detach(), u_hist=s.u_hist.detach(), features=s.features.detach())
 
 
 def _raise_recompile_limit(limit: int = 256) -> None:
@@ -575,13 +647,3 @@ def _raise_recompile_limit(limit: int = 256) -> None:
     if hasattr(cfg, "accumulated_recompile_limit") and cfg.accumulated_recompile_limit < 4 * limit:
         cfg.accumulated_recompile_limit = 4 * limit
 
-
-def merge_states(mask: Tensor, new: TaskState, old: TaskState) -> TaskState:
-    """Row-wise ``where(mask, new, old)`` over every tensor of a :class:`TaskState`."""
-    def pick(a: Tensor, b: Tensor) -> Tensor:
-        m = mask.reshape(mask.shape[0], *([1] * (a.dim() - 1)))
-        return torch.where(m, a, b)
-
-    quad = QuadState(*(pick(a, b) for a, b in zip(new.quad, old.quad)))
-    return TaskState(quad, pick(new.u_hist, old.u_hist), pick(new.features, old.features), pick(new.t, old.t),
-                     pick(new.thrust_scale, old.thrust_scale), pick(new.drag_scale, old.drag_scale))
