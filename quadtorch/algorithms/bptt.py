@@ -60,8 +60,7 @@ class BPTT:
         a = cfg.algo
         if a.grad not in DIFFERENTIABLE_MODES:
             raise ConfigError("algo.grad", f"BPTT needs simulator gradients: one of {DIFFERENTIABLE_MODES}, got {a.grad!r}")
-        task.grad = a.grad
-        self.grad_mode = a.grad
+        self.grad_mode = a.grad          # passed to every step: the task itself is left as built
         # optional switch to full-model gradients from this iteration on (null: never)
         self.full_from = a.get("grad_full_from")
         if self.full_from is not None and (not isinstance(self.full_from, int) or self.full_from < 0):
@@ -98,9 +97,11 @@ class BPTT:
         the first one) instead of starting fresh ones."""
         return self.window < self.task.episode_steps and self._started
 
-    def rollout(self, steps: int | None = None) -> Tensor:
-        """Differentiable returns ``[N]`` of one window (the auxiliary boundary cost included)."""
+    def rollout(self, steps: int | None = None, grad: str | None = None) -> Tensor:
+        """Differentiable returns ``[N]`` of one window (the auxiliary boundary cost included) with
+        gradient mode ``grad`` (``algo.grad`` when ``None``)."""
         task = self.task
+        grad = self.grad_mode if grad is None else grad
         steps = self.window if steps is None else steps
         if not self._continues_episodes:
             task.reset()
@@ -111,7 +112,7 @@ class BPTT:
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
         alive = torch.ones(task.num_envs, dtype=torch.bool, device=task.device)
         for _ in range(steps):
-            out = task.step(self.policy(obs), auto_reset=True)
+            out = task.step(self.policy(obs), auto_reset=True, grad=grad)
             r = out.reward
             if self.boundary_weight > 0:
                 r = r - self.boundary_cost(out.next_quad.p)
@@ -125,11 +126,9 @@ class BPTT:
         state = self.task.generator.get_state()
         modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
         for mode in modes:
-            self.task.grad = mode
-            ret = self.rollout(steps=2)
+            ret = self.rollout(steps=2, grad=mode)
             (-ret.mean()).backward()
             self.optimizer.zero_grad(set_to_none=True)
-        self.task.grad = self.grad_mode
         self.task.generator.set_state(state)
         self._started = False
 
@@ -140,8 +139,7 @@ class BPTT:
         return self.grad_mode
 
     def train_iteration(self, iteration: int) -> dict[str, float]:
-        self.task.grad = self.grad_for(iteration)
-        ret = self.rollout()
+        ret = self.rollout(grad=self.grad_for(iteration))
         loss = -ret.mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

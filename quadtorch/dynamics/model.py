@@ -41,13 +41,16 @@ class QuadrotorDynamics:
         self.grad = check_grad_mode(grad)
         self.lags = tuple(LagCoefficients.from_params(params, h) for h in schedule.durations)
 
-    def step(self, state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor) -> QuadState:
-        """``commands``: ``[N, K, 4]``, the delayed command of each sub-interval of the schedule."""
+    def step(self, state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
+             grad: GradMode | None = None) -> QuadState:
+        """``commands``: ``[N, K, 4]``, the delayed command of each sub-interval of the schedule;
+        ``grad``: the gradient mode of this step (``None``: the default given at construction)."""
         P, sched = self.params, self.schedule
-        if self.grad in SURROGATE_MODES:
-            lags = self.lags if self.grad == "lagged" else None
+        grad = self.grad if grad is None else grad
+        if grad in SURROGATE_MODES:
+            lags = self.lags if grad == "lagged" else None
             return surrogate_step(state, commands, thrust_scale, drag_scale, P, sched.substeps, sched.sim_dt, lags)
-        if self.grad == "none":
+        if grad == "none":
             with torch.no_grad():
                 return self._full(state.detach(), commands.detach(), thrust_scale, drag_scale)
         return self._full(state, commands, thrust_scale, drag_scale)

@@ -558,17 +558,18 @@ class HoverTask:
     def clip_action(self, action: Tensor) -> Tensor:
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
 
-    def step_core(self, state: TaskState, action: Tensor, noise: tuple[Tensor, Tensor] | None
-                  ) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
+    def step_core(self, state: TaskState, action: Tensor, noise: tuple[Tensor, Tensor] | None,
+                  grad: str | None = None) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
         """Pure step: ``(state, action, reset noise or None) -> (state', obs', reward, terminated, truncated, quad')``.
 
         ``noise`` is the ``(uniform, normal)`` draw of :meth:`_draw_noise`: the environments that end
-        restart from the initial states it maps to (in the same compiled graph as the step)."""
+        restart from the initial states it maps to (in the same compiled graph as the step).
+        ``grad``: the gradient mode of this step (``None``: the task's)."""
         u = self.clip_action(action)
         u_prev = state.u_hist[:, 0]
         hist = torch.cat((u.unsqueeze(1), state.u_hist[:, :-1]), dim=1)          # hist[:, j] = u_{t-j}
         commands = torch.stack([hist[:, lag] for lag in self.schedule.lags], dim=1)
-        quad = self.dynamics.step(state.quad, commands, state.thrust_scale, state.drag_scale)
+        quad = self.dynamics.step(state.quad, commands, state.thrust_scale, state.drag_scale, grad)
 
         finite = torch.isfinite(quad.p).all(-1) & torch.isfinite(quad.v).all(-1) & \
             torch.isfinite(quad.R).flatten(1).all(-1) & torch.isfinite(quad.omega).all(-1)
@@ -598,12 +599,14 @@ class HoverTask:
             nxt = merge_states(done, fresh, nxt)
         return nxt, self.observe(nxt), reward, terminated, truncated, quad
 
-    def step(self, action: Tensor, auto_reset: bool = True) -> StepOutput:
+    def step(self, action: Tensor, auto_reset: bool = True, grad: str | None = None) -> StepOutput:
         """Advance every environment by one policy step under ``action`` ``[N, 4]`` (physical units).
 
         With ``auto_reset`` the environments that crashed or reached the episode length start a new
         episode (fresh draws from the task's initial distribution) while the others keep their
-        autograd history; the returned observation is then that of the new episode.
+        autograd history; the returned observation is then that of the new episode. ``grad`` is
+        the gradient mode of this step (``simple``, ``lagged``, ``full``, ``none``; ``None``: the
+        task's own, :attr:`grad`): a trainer passes its mode per call instead of changing the task.
         """
         if action.shape != (self.num_envs, 4):
             raise ValueError(f"action: expected shape [{self.num_envs}, 4], got {list(action.shape)}")
@@ -612,10 +615,12 @@ class HoverTask:
         if self.check_finite and not bool(torch.isfinite(action).all()):
             bad = (~torch.isfinite(action)).any(-1).nonzero().flatten().tolist()
             raise NonFiniteError(f"action: NaN or Inf in environments {bad[:10]}")
-        if self.grad == "none":
+        if grad is not None:
+            check_grad_mode(grad)
+        if (self.grad if grad is None else grad) == "none":
             action = action.detach()          # grad="none": no graph at all, not even through the action terms
         noise = self._draw_noise(self.num_envs, self.init) if auto_reset else None
-        nxt, obs, reward, terminated, truncated, quad = self._step_fn(self.state, action, noise)
+        nxt, obs, reward, terminated, truncated, quad = self._step_fn(self.state, action, noise, grad)
         self.state = nxt
         return StepOutput(obs, reward, terminated, truncated, quad)
 
