@@ -24,6 +24,7 @@ time_limit_s: null     # stop training once its wall time (evaluation excluded) 
 resume: null           # path of a checkpoint to continue from
 checkpoint_every: 50   # iterations between checkpoints (the last one is always written)
 export: true           # export the trained policy (TorchScript, observation scaling inside)
+export_formats: [pt2, onnx, c]   # with export: also policy.pt2 (torch.export), policy.onnx, policy.h (C); docs/deploy.md
 progress: true         # progress bar
 
 hydra:

@@ -27,6 +27,7 @@ from quadtorch.errors import ConfigError
 from quadtorch.evaluation import EvalResult, Evaluator
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
 from quadtorch.policies import MLPPolicy, export_policy
+from quadtorch.policies.deploy import FORMATS, export_all, load_exported
 from quadtorch.tasks import task_names
 from quadtorch.utils.checkpoint import load_checkpoint, remove_stray_tmp, save_checkpoint
 
@@ -67,6 +68,9 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError("eval.every", f"must be a positive number of iterations, got {cfg.eval.every}")
     if int(cfg.checkpoint_every) < 1:
         raise ConfigError("checkpoint_every", f"must be positive, got {cfg.checkpoint_every}")
+    formats = cfg.get("export_formats") or []
+    if isinstance(formats, str) or any(f not in FORMATS for f in formats):
+        raise ConfigError("export_formats", f"must be a list of {sorted(FORMATS)}, got {formats!r}")
     if cfg.get("threads") is not None and int(cfg.threads) < 1:
         raise ConfigError("threads", f"must be a positive integer or null, got {cfg.threads}")
     if cfg.get("time_limit_s") is not None and not float(cfg.time_limit_s) > 0:
@@ -235,6 +239,7 @@ class RunLock:
 
 # keys a resumed run may change: they alter neither the training nor its numbers
 RESUME_MUTABLE = ("iterations", "resume", "progress", "threads", "time_limit_s", "checkpoint_every", "export",
+                  "export_formats",
                   "eval.every", "eval.long_every_eval", "eval.plot_envs")
 
 
@@ -586,6 +591,8 @@ class Run:
         }
         if cfg.export:
             summary["policy"] = export_policy(algo.policy, self.task, str(self.out / "policy.pt"))
+            if cfg.get("export_formats"):
+                summary["deploy"] = export_all(load_exported(summary["policy"]), self.out, list(cfg.export_formats))
         summary["eval_time_s"] = round(self.eval_time, 3)
         summary["total_time_s"] = round(time.perf_counter() - self._started, 3)   # this process, from Run()
         tmp = self.out / "summary.json.tmp"

@@ -1,0 +1,123 @@
+"""Deployable exports: torch.export (.pt2), ONNX (checked with onnxruntime) and the C header
+(compiled with the system compiler), each against the TorchScript policy on 1,000 observations."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from quadtorch.algorithms.ppo import ActionMean, DeterministicPolicy
+from quadtorch.errors import ConfigError
+from quadtorch.policies import MLPPolicy, export_policy
+from quadtorch.policies.deploy import c_header, export_all, load_exported
+from quadtorch.policies.mlp import mlp
+
+from conftest import make_task
+
+MAIN_C = r"""
+#include <stdio.h>
+#include "policy.h"
+int main(int argc, char **argv) {
+    if (argc < 3) return 2;
+    FILE *in = fopen(argv[1], "rb"), *out = fopen(argv[2], "wb");
+    float obs[QUADTORCH_N_OBS], action[4];
+    while (fread(obs, sizeof(float), QUADTORCH_N_OBS, in) == QUADTORCH_N_OBS) {
+        quadtorch_policy(obs, action);
+        fwrite(action, sizeof(float), 4, out);
+    }
+    fclose(in);
+    fclose(out);
+    return 0;
+}
+"""
+
+
+def _observations(task, n: int = 1000) -> torch.Tensor:
+    """Raw observations of the contract: states the task visits, perturbed (1,000 rows)."""
+    g = torch.Generator().manual_seed(1)
+    raw = task.raw_observation(task.state).float()
+    rows = raw[torch.randint(0, raw.shape[0], (n,), generator=g)]
+    return rows + 0.05 * torch.randn(rows.shape, generator=g) * rows.abs().clamp(min=0.1)
+
+
+def _policy(task, kind: str, activation: str) -> nn.Module:
+    torch.manual_seed(0)
+    if kind == "bptt":
+        return MLPPolicy(task.obs_dim, [64, 48], task.u_hover, activation, out_init_scale=0.5)
+    net = mlp(task.obs_dim, [64, 48], 4, activation)
+    return DeterministicPolicy(ActionMean(net, task.action_low, task.action_high), task.action_low, task.action_high)
+
+
+def _reference64(module, x: torch.Tensor) -> torch.Tensor:
+    """The exported policy's function in float64, layer by layer (the truth both float32 paths approximate)."""
+    from quadtorch.policies.deploy import _layers
+    h = (x.double() * module.obs_scale.double() + module.obs_offset.double()) @ module.obs_mix_t.double()
+    for w, b, act in _layers(module):
+        h = h @ w.T + b
+        h = {"relu": torch.relu, "tanh": torch.tanh, "elu": nn.functional.elu, None: lambda z: z}[act](h)
+    return torch.maximum(torch.minimum(h, module.action_high.double()), module.action_low.double())
+
+
+@pytest.mark.parametrize("obs, kind, activation", [("state", "bptt", "relu"), ("features", "bptt", "tanh"),
+                                                   ("features", "ppo", "elu"), ("state", "ppo", "relu")])
+def test_every_format_computes_the_exported_policy(tmp_path, obs, kind, activation):
+    task = make_task(64, obs=obs)
+    path = export_policy(_policy(task, kind, activation), task, str(tmp_path / "policy.pt"))
+    module = load_exported(path)
+    out = export_all(module, tmp_path)
+    x = _observations(task)
+    with torch.no_grad():
+        want = module(x)
+    assert want.shape == (1000, 4)
+
+    program = torch.export.load(out["pt2"]).module()
+    torch.testing.assert_close(program(x), want, atol=1e-5, rtol=0)
+
+    ort = pytest.importorskip("onnxruntime")
+    session = ort.InferenceSession(out["onnx"])
+    got = session.run(None, {"obs": x.numpy()})[0]
+    np.testing.assert_allclose(got, want.numpy(), atol=1e-5, rtol=0)
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler on this machine")
+    (tmp_path / "main.c").write_text(MAIN_C)
+    exe = tmp_path / "policy_c"
+    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror", "-o", str(exe),
+                    str(tmp_path / "main.c"), "-I", str(tmp_path), "-lm"], check=True, capture_output=True)
+    x.numpy().astype(np.float32).tofile(tmp_path / "obs.bin")
+    subprocess.run([str(exe), str(tmp_path / "obs.bin"), str(tmp_path / "act.bin")], check=True)
+    got_c = torch.from_numpy(np.fromfile(tmp_path / "act.bin", dtype=np.float32).reshape(-1, 4))
+    truth = _reference64(module, x)
+    # the header folds the observation scaling and the history mix into the first layer and runs in
+    # float32: within 1e-5 of each command's range of the float64 function, as PyTorch's float32 is
+    span = (module.action_high - module.action_low).double()
+    assert ((got_c.double() - truth).abs() <= 1e-5 * span).all(), (got_c.double() - truth).abs().max(0)
+    assert ((want.double() - truth).abs() <= 1e-5 * span).all()
+
+
+def test_header_is_self_contained_and_names_its_size():
+    task = make_task(4, obs="features")
+    module = torch.jit.script(__import__("quadtorch.policies.mlp", fromlist=["ExportedPolicy"]).ExportedPolicy(
+        _policy(task, "bptt", "relu").net, *task.observation_affine(), task.action_low, task.action_high,
+        task.observation_mix()))
+    text = c_header(module)
+    assert "#define QUADTORCH_N_OBS 82" in text and "#include <math.h>" in text
+    assert "void quadtorch_policy(const float obs[QUADTORCH_N_OBS], float action[4])" in text
+    assert "malloc" not in text
+
+
+def test_load_exported_refuses_other_files(tmp_path):
+    with pytest.raises(ConfigError, match="policy"):
+        load_exported(tmp_path / "missing.pt")
+    bad = tmp_path / "notes.pt"
+    bad.write_text("not a policy")
+    with pytest.raises(ConfigError, match="not an exported policy"):
+        load_exported(bad)
+    with pytest.raises(ConfigError, match="export_formats"):
+        export_all(load_exported(export_policy(_policy(make_task(2), "bptt", "relu"), make_task(2),
+                                               str(tmp_path / "p.pt"))), tmp_path, ["tflite"])
