@@ -121,3 +121,33 @@ def test_load_exported_refuses_other_files(tmp_path):
     with pytest.raises(ConfigError, match="export_formats"):
         export_all(load_exported(export_policy(_policy(make_task(2), "bptt", "relu"), make_task(2),
                                                str(tmp_path / "p.pt"))), tmp_path, ["tflite"])
+
+
+@pytest.mark.parametrize("obs", ["state", "features"])
+def test_onboard_controller_issues_the_simulator_loops_commands(tmp_path, obs):
+    """The onboard loop, fed only the poses of a simulated flight, issues the commands the
+    simulator loop issued on that flight (the same observations: the pose and feature parts bit
+    for bit, the command history to the last bits a batch-of-one matrix product may differ by)."""
+    from quadtorch.policies.onboard import OnboardController
+    task = make_task(3, obs=obs, randomize=True)
+    module = load_exported(export_policy(_policy(task, "bptt", "relu"), task, str(tmp_path / "policy.pt")))
+    poses, observations, commands = [], [], []
+    with torch.no_grad():
+        for _ in range(60):
+            q = task.state.quad
+            poses.append((q.p.clone(), q.R.clone(), q.v.clone()))
+            raw = task.raw_observation(task.state)
+            u = module(raw)
+            observations.append(raw)
+            commands.append(u)
+            task.step(u, auto_reset=False)
+    ctrl = OnboardController.from_policy(tmp_path / "policy.pt")
+    assert ctrl.kind == obs
+    for i in range(3):
+        ctrl.reset()
+        for (p, R, v), raw, u in zip(poses, observations, commands):
+            command = ctrl(p[i], R[i], v[i] if obs == "state" else None)
+            k = raw.shape[1] - 12                                   # the last 3 commands follow
+            torch.testing.assert_close(ctrl.last_observation[:k], raw[i, :k], atol=0, rtol=0)
+            torch.testing.assert_close(ctrl.last_observation[k:], raw[i, k:], atol=1e-6, rtol=1e-6)
+            torch.testing.assert_close(command, u[i], atol=1e-5, rtol=1e-6)
