@@ -86,30 +86,37 @@ def as_container(cfg: Mapping[str, Any] | DictConfig) -> dict:
 
 def make_task(cfg: DictConfig, num_envs: int | None = None, grad: str | None = None, **kwargs):
     """The task named by ``cfg.task.name`` (:mod:`quadtorch.tasks.registry`) from a composed config:
-    the one place a task is built (trainers, evaluation, the torchrl env, benchmarks and tests).
+    the one place a task is built (trainers, evaluation, the torchrl env, benchmarks and tests; the
+    last three through :func:`compose_task`).
 
     ``episode_steps``, ``init`` and ``randomize`` override those task settings; other keyword
     arguments go to the task's constructor (``seed``, ``compile``, ``dynamic``, ``delay``)."""
+    top = {k: cfg.get(k) for k in ("num_envs", "device", "dtype", "seed", "compile", "grad")}
+    return _build_task(as_container(cfg.task), as_container(cfg.quadrotor), as_container(cfg.camera),
+                       as_container(cfg.obs), top, num_envs, grad, kwargs)
+
+
+def _build_task(task_cfg: dict, quad_cfg: dict, cam_cfg: dict, obs_cfg: dict, top: dict, num_envs: int | None,
+                grad: str | None, kwargs: dict):
     from quadtorch.tasks import task_class
 
-    task_cfg = as_container(cfg.task)
     for key in ("episode_steps", "init", "randomize"):   # task-config entries that callers may override
         if key in kwargs:
             task_cfg[key] = kwargs.pop(key)
     if task_cfg.get("delay") is None:                   # configurations stored before task.delay: ${obs.delay}
-        task_cfg["delay"] = cfg.obs.delay
+        task_cfg["delay"] = obs_cfg["delay"]
     options = dict(
-        num_envs=int(cfg.num_envs if num_envs is None else num_envs),
-        obs=cfg.obs.type,
-        grad=grad if grad is not None else cfg.get("grad", "simple"),
-        device=resolve_device(cfg.device),
-        dtype=resolve_dtype(cfg.dtype),
-        seed=int(cfg.seed),
-        compile=bool(cfg.get("compile", False)),
+        num_envs=int(top["num_envs"] if num_envs is None else num_envs),
+        obs=obs_cfg["type"],
+        grad=grad if grad is not None else (top.get("grad") or "simple"),
+        device=resolve_device(top["device"]),
+        dtype=resolve_dtype(top["dtype"]),
+        seed=int(top["seed"]),
+        compile=bool(top.get("compile") or False),
     )
     options.update(kwargs)
     cls = task_class(str(task_cfg.get("name", "hover")))
-    return cls(task_cfg, as_container(cfg.quadrotor), as_container(cfg.camera), **options)
+    return cls(task_cfg, quad_cfg, cam_cfg, **options)
 
 
 def compose_task(task: str = "hover", obs: str = "state", quadrotor: str = "example", camera: str = "example",
@@ -117,20 +124,25 @@ def compose_task(task: str = "hover", obs: str = "state", quadrotor: str = "exam
                  quad_overrides: Mapping[str, Any] | None = None, cam_overrides: Mapping[str, Any] | None = None,
                  overrides: Iterable[str] = (), **kwargs):
     """A task from the config groups by name (``conf/task/<task>.yaml`` and so on), for code that has
-    no composed config (the torchrl env, benchmarks, tests): composes them and calls :func:`make_task`.
+    no composed config (the torchrl env, benchmarks, tests): composes them and builds the task as
+    :func:`make_task` does.
 
-    ``*_overrides`` replace top-level keys of the group (a misspelled key is refused naming it);
-    ``overrides`` are Hydra overrides of the whole config."""
-    key = (f"task={task}", f"obs={obs}", f"quadrotor={quadrotor}", f"camera={camera}", *overrides)
+    The task is the one its YAML describes (the algorithm recipes of ``conf/algo_obs/`` are left
+    out). ``*_overrides`` replace top-level keys of the group (a misspelled key is refused naming
+    it); ``overrides`` are Hydra overrides of the whole config."""
+    # without algo_obs: the task as its own YAML has it, not as a trainer's recipe changes it
+    key = ("~algo_obs", f"task={task}", f"obs={obs}", f"quadrotor={quadrotor}", f"camera={camera}", *overrides)
     if key not in _COMPOSED:                             # composing takes about 0.1 s; tests build hundreds of tasks
         _COMPOSED[key] = OmegaConf.to_container(load_config(list(key)), resolve=True)
-    cfg = OmegaConf.create(copy.deepcopy(_COMPOSED[key]))
+    full = _COMPOSED[key]
+    groups = {g: copy.deepcopy(full[g]) for g in ("task", "quadrotor", "camera", "obs")}
     for group, extra in (("task", task_overrides), ("quadrotor", quad_overrides), ("camera", cam_overrides)):
         if not extra:
             continue
-        node = cfg[group]
-        unknown = sorted(set(extra) - set(node.keys()))
+        unknown = sorted(set(extra) - set(groups[group]))
         if unknown:
-            raise ConfigError(f"{group}_overrides.{unknown[0]}", f"not a {group} setting; the keys are {sorted(node.keys())}")
-        cfg[group] = OmegaConf.create({**as_container(node), **dict(extra)})
-    return make_task(cfg, num_envs=num_envs, **kwargs)
+            raise ConfigError(f"{group}_overrides.{unknown[0]}", f"not a {group} setting; the keys are {sorted(groups[group])}")
+        groups[group].update(copy.deepcopy(dict(extra)))
+    top = {k: full.get(k) for k in ("num_envs", "device", "dtype", "seed", "compile")}
+    return _build_task(groups["task"], groups["quadrotor"], groups["camera"], groups["obs"], top, num_envs, None,
+                       kwargs)

@@ -26,6 +26,7 @@ from omegaconf import OmegaConf
 from quadtorch.config import make_task
 from quadtorch.errors import ConfigError
 from quadtorch.evaluation import Evaluator
+from quadtorch.evaluation.video import trajectory_video
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
 from quadtorch.utils.checkpoint import load_checkpoint
 
@@ -117,6 +118,10 @@ def main(argv: list[str] | None = None) -> dict:
                                       f"{tag} evaluation ({cfg.algo.name}, {cfg.obs.type}): return "
                                       f"{res.mean_return:.2f}, success {100 * res.success_rate:.0f}%"),
                     str(out / f"trajectories_{tag}.png"))
+    if cfg.eval.get("video", True):                # the last (long) evaluation, as a video (older runs' configs
+        report["video"] = str(trajectory_video(     # have no video keys: the defaults)
+            res, out / f"trajectories_{tag}.mp4", task.dt, task.goal.tolist(), fps=int(cfg.eval.get("video_fps", 25)),
+            envs=int(cfg.eval.get("video_envs", 4)), camera=task.camera, points=task.feature_points))
     (out / "metrics.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
     print(f"plots: {out}")

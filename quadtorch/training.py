@@ -26,6 +26,7 @@ from quadtorch.dynamics.model import check_grad_mode
 from quadtorch.errors import ConfigError
 from quadtorch.evaluation import EvalResult, Evaluator
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
+from quadtorch.evaluation.video import trajectory_video
 from quadtorch.policies import MLPPolicy, export_policy
 from quadtorch.policies.deploy import FORMATS, export_all, load_exported
 from quadtorch.tasks import task_names
@@ -37,7 +38,7 @@ ALGORITHMS = ("bptt", "ppo")
 
 # every boolean of the configuration: text such as `compile=no` must not count as true
 BOOLEAN_KEYS = ("compile", "progress", "export", "task.randomize", "task.check_finite", "task.reward.crash_penalty",
-                "pretrain.enabled", "teacher.enabled", "eval.throw", "eval.long_every_eval")
+                "pretrain.enabled", "teacher.enabled", "eval.throw", "eval.long_every_eval", "eval.video")
 NULLABLE_BOOLEAN_KEYS = ("eval.compile", "distill.compile")
 
 
@@ -68,6 +69,10 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError("eval.every", f"must be a positive number of iterations, got {cfg.eval.every}")
     if int(cfg.checkpoint_every) < 1:
         raise ConfigError("checkpoint_every", f"must be positive, got {cfg.checkpoint_every}")
+    for key in ("eval.video_envs", "eval.video_fps"):
+        v = OmegaConf.select(cfg, key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ConfigError(key, f"must be a positive integer, got {v!r}")
     formats = cfg.get("export_formats") or []
     if isinstance(formats, str) or any(f not in FORMATS for f in formats):
         raise ConfigError("export_formats", f"must be a list of {sorted(FORMATS)}, got {formats!r}")
@@ -240,7 +245,8 @@ class RunLock:
 # keys a resumed run may change: they alter neither the training nor its numbers
 RESUME_MUTABLE = ("iterations", "resume", "progress", "threads", "time_limit_s", "checkpoint_every", "export",
                   "export_formats",
-                  "eval.every", "eval.long_every_eval", "eval.plot_envs")
+                  "eval.every", "eval.long_every_eval", "eval.plot_envs", "eval.video", "eval.video_envs",
+                  "eval.video_fps")
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -565,6 +571,12 @@ class Run:
                                       f"{long.seconds:.0f} s evaluation: return {long.mean_return:.2f}, "
                                       f"success {100 * long.success_rate:.0f}%"),
                     str(self.out / "trajectories_10s.png"))
+        video = None
+        if cfg.eval.get("video", False):
+            video = str(trajectory_video(long, self.out / "trajectories_10s.mp4", self.task.dt,
+                                         self.task.goal.tolist(), fps=int(cfg.eval.video_fps),
+                                         envs=int(cfg.eval.video_envs), camera=self.task.camera,
+                                         points=self.task.feature_points))
         throw = None
         if cfg.eval.get("throw", False):
             throw = self.evaluator.run(algo.act, seconds=float(cfg.eval.long_seconds), init="throw")
@@ -587,6 +599,7 @@ class Run:
             **({"task": self.task.name, **{k: v for k, v in {**res.metrics(), **long.metrics("_10s")}.items()
                                            if k.startswith("tracking_")}} if self.task.moving_target else {}),
             **({} if throw is None else throw.metrics("_throw")),
+            **({} if video is None else {"video": video}),
             **self.pretrain_info,
         }
         if cfg.export:

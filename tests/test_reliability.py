@@ -18,7 +18,7 @@ from quadtorch.training import Run
 from quadtorch.utils.checkpoint import load_checkpoint, save_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
-FAST = ["compile=false", "progress=false", "eval.num_envs=16", "policy.hidden=[32,32]", "threads=2",
+FAST = ["compile=false", "progress=false", "eval.video=false", "eval.num_envs=16", "policy.hidden=[32,32]", "threads=2",
         "task.sim_dt=0.005", "eval.long_seconds=1.0", "eval.throw=false"]
 
 

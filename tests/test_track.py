@@ -16,7 +16,7 @@ from quadtorch.training import Run
 
 from conftest import make_task as make_test_task
 
-FAST = ["compile=false", "progress=false", "eval.num_envs=16", "policy.hidden=[64,64]", "threads=2",
+FAST = ["compile=false", "progress=false", "eval.video=false", "eval.num_envs=16", "policy.hidden=[64,64]", "threads=2",
         "task.sim_dt=0.005", "eval.long_seconds=3.0"]
 D64 = dict(device=torch.device("cpu"), dtype=torch.float64)
 

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # small, eager, fast: every test here runs in seconds on 2 cores
 # (5 ms integration steps keep the eager full model cheap; the delay 0.03 s stays a multiple of it)
-FAST = ["compile=false", "progress=false", "eval.num_envs=32", "policy.hidden=[64,64]", "threads=2",
+FAST = ["compile=false", "progress=false", "eval.video=false", "eval.num_envs=32", "policy.hidden=[64,64]", "threads=2",
         "task.sim_dt=0.005", "eval.long_seconds=3.0"]
 
 
@@ -34,7 +34,7 @@ def _curve(out: Path) -> list[dict]:
 def test_bptt_short_run_learns_and_writes_outputs(tmp_path):
     # the default distribution and no boundary cost: 32 envs of the default's throw mix are too noisy for 20 iterations
     cfg = _cfg("num_envs=32", "iterations=20", "eval.every=10", "algo.lr=1e-2", "policy.hidden=[256,256]",
-               "task.init=default", "algo.boundary.weight=0")
+               "task.init=default", "algo.boundary.weight=0", "eval.video=true")
     summary = Run(cfg, tmp_path).train()
     curve = _curve(tmp_path)
     assert [int(r["iteration"]) for r in curve] == [0, 10, 20]
@@ -48,7 +48,8 @@ def test_bptt_short_run_learns_and_writes_outputs(tmp_path):
         assert key in summary
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk["algo"] == "bptt" and on_disk["obs"] == "state"
-    for name in ("trajectories.png", "trajectories_10s.png", "checkpoint.pt", "policy.pt"):
+    for name in ("trajectories.png", "trajectories_10s.png", "trajectories_10s.mp4", "checkpoint.pt", "policy.pt",
+                 "policy.pt2", "policy.onnx", "policy.h"):
         assert (tmp_path / name).stat().st_size > 0, name
     assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
     # the exported controller flies from raw observations with its scaling inside

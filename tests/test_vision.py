@@ -15,7 +15,7 @@ from quadtorch.evaluation.evaluate import settle_times
 from quadtorch.training import Run, teacher_config
 
 # small, eager, fast (see test_training.FAST)
-FAST = ["compile=false", "progress=false", "eval.num_envs=16", "threads=2", "task.sim_dt=0.005",
+FAST = ["compile=false", "progress=false", "eval.video=false", "eval.num_envs=16", "threads=2", "task.sim_dt=0.005",
         "eval.long_seconds=3.0"]
 TINY = ["algo=bptt", "obs=features", "num_envs=8", "iterations=2", "eval.every=1", "policy.hidden=[32,32]",
         "teacher.config.num_envs=8", "teacher.config.iterations=3", "teacher.config.policy.hidden=[32,32]",

@@ -11,6 +11,9 @@ throw: true           # at the end, also fly long_seconds from the throw distrib
                       # real-world test): *_throw in summary.json, trajectories_throw.png
 long_every_eval: false # also run the long evaluation at every evaluation (else only at the end)
 plot_envs: 16          # trajectories drawn in the plots
+video: true            # at the end, a video of the long evaluation (trajectories_10s.mp4; a gif without ffmpeg)
+video_envs: 4          # vehicles in the video
+video_fps: 25          # frames per second of real time
 tracking_tol: 0.2      # tasks with a moving target: tracking_share is the share of steps within this (m)
 success:               # success: no crash and, at the end of the episode, all of
   position_tol: 0.3    #   |p - goal| below this (m); the +-5% thrust randomisation leaves a

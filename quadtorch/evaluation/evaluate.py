@@ -30,6 +30,7 @@ class EvalResult:
     settle_time: Tensor = field(repr=False, default=None)  # [N] s until stable to the end (inf: never)
     wall_time_s: float = 0.0
     targets: Tensor | None = field(repr=False, default=None)  # [T + 1, n_plot, 3] target positions (plots)
+    attitudes: Tensor | None = field(repr=False, default=None)  # [T + 1, n_plot, 3, 3] (videos)
     tracking: bool = False          # the task's target moves: report tracking error metrics
     tracking_rmse: float = float("nan")    # RMS over the episode of |p - target| (mean over episodes), m
     tracking_share: float = float("nan")   # share of the steps within eval.tracking_tol of the target
@@ -145,6 +146,7 @@ class Evaluator:
         k = min(self.plot_envs, n)
         positions = [task.state.quad.p[:k].clone()]
         targets = [task.target_positions(task.state)[:k].clone()]
+        attitudes = [task.state.quad.R[:k].clone()]
         e, sp = task.target_errors(task.state)
         err, speed, inside = [e], [sp], [e < self.tracking_tol]
         for _ in range(T):
@@ -155,6 +157,7 @@ class Evaluator:
             e, sp = task.target_errors(task.state)
             positions.append(torch.where(alive[:k, None], out.next_quad.p[:k], positions[-1]))
             targets.append(task.target_positions(task.state)[:k])
+            attitudes.append(torch.where(alive[:k, None, None], out.next_quad.R[:k], attitudes[-1]))
             err.append(torch.where(alive, e, err[-1]))
             speed.append(torch.where(alive, sp, speed[-1]))
             inside.append(alive & (e < self.tracking_tol))
@@ -176,6 +179,7 @@ class Evaluator:
             settle_time=settle.cpu(),
             wall_time_s=time.perf_counter() - start,
             targets=torch.stack(targets).cpu(),
+            attitudes=torch.stack(attitudes).cpu(),
             tracking=tracking,
             tracking_rmse=float(err_t.square().mean(0).sqrt().mean()),
             tracking_share=float(torch.stack(inside).float().mean()),

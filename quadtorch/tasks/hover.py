@@ -455,8 +455,9 @@ class HoverTask:
                          dim=-1)
 
     def raw_state_observation(self, state: TaskState) -> Tensor:
-        """The state task's unscaled observation ``[p, vec(R), v, last actions]`` in any obs mode
-        (what a state-based teacher policy flies on, see :mod:`quadtorch.algorithms.distill`)."""
+        """The state task's unscaled observation ``[p, vec(R), v, target block, last actions]`` in any
+        obs mode (what a state-based teacher policy flies on, see :mod:`quadtorch.algorithms.distill`;
+        the target block is empty for hover)."""
         n = state.t.shape[0]
         q = state.quad
         return torch.cat((q.p, q.R.reshape(n, 9), q.v, self.target_observation(state, privileged=True),

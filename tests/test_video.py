@@ -1,0 +1,37 @@
+"""Rollout videos: frames of the evaluation's trajectories, written as mp4 (imageio's ffmpeg plugin)."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from quadtorch.config import load_config, make_task
+from quadtorch.evaluation import Evaluator
+from quadtorch.evaluation.video import trajectory_video
+
+
+@pytest.mark.parametrize("task", ["hover", "track"])
+def test_video_has_one_frame_per_period_and_the_plotted_vehicles(tmp_path, task):
+    iio = pytest.importorskip("imageio.v3")
+    cfg = load_config([f"task={task}", "compile=false", "eval.num_envs=6", "task.sim_dt=0.005"])
+    ev = Evaluator(cfg.eval, lambda **kw: make_task(cfg, **kw))
+    res = ev.run(lambda obs: ev._task.u_hover.expand(obs.shape[0], 4), seconds=1.0)
+    assert res.attitudes.shape == (51, 6, 3, 3)
+    R0 = res.attitudes[0]
+    torch.testing.assert_close(R0 @ R0.transpose(-1, -2), torch.eye(3).expand(6, 3, 3), atol=1e-5, rtol=0)
+    path = trajectory_video(res, tmp_path / "flight.mp4", ev._task.dt, ev._task.goal.tolist(), fps=25, envs=3,
+                            camera=ev._task.camera, points=ev._task.feature_points)
+    frames = iio.imread(path)
+    assert frames.shape[0] == math.ceil(51 / 2) and frames.shape[-1] == 3      # 50 Hz steps at 25 fps
+    assert frames.shape[1] > 100 and frames.shape[2] > 100
+    assert frames[0].std() > 0 and not (frames[0] == frames[-1]).all()       # the vehicles moved
+
+
+def test_video_needs_the_attitudes(tmp_path):
+    cfg = load_config(["compile=false", "eval.num_envs=2", "task.sim_dt=0.005"])
+    ev = Evaluator(cfg.eval, lambda **kw: make_task(cfg, **kw))
+    res = ev.run(lambda obs: ev._task.u_hover.expand(obs.shape[0], 4), seconds=0.1)
+    res.attitudes = None
+    with pytest.raises(ValueError, match="attitudes"):
+        trajectory_video(res, tmp_path / "x.mp4", 0.02)
