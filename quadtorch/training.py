@@ -571,12 +571,13 @@ class Run:
                                       f"{long.seconds:.0f} s evaluation: return {long.mean_return:.2f}, "
                                       f"success {100 * long.success_rate:.0f}%"),
                     str(self.out / "trajectories_10s.png"))
-        video = None
+        video, started = None, time.perf_counter()
         if cfg.eval.get("video", False):
             video = str(trajectory_video(long, self.out / "trajectories_10s.mp4", self.task.dt,
                                          self.task.goal.tolist(), fps=int(cfg.eval.video_fps),
                                          envs=int(cfg.eval.video_envs), camera=self.task.camera,
                                          points=self.task.feature_points))
+        video_time = time.perf_counter() - started
         throw = None
         if cfg.eval.get("throw", False):
             throw = self.evaluator.run(algo.act, seconds=float(cfg.eval.long_seconds), init="throw")
@@ -599,13 +600,15 @@ class Run:
             **({"task": self.task.name, **{k: v for k, v in {**res.metrics(), **long.metrics("_10s")}.items()
                                            if k.startswith("tracking_")}} if self.task.moving_target else {}),
             **({} if throw is None else throw.metrics("_throw")),
-            **({} if video is None else {"video": video}),
+            **({} if video is None else {"video": video, "video_time_s": round(video_time, 3)}),
             **self.pretrain_info,
         }
         if cfg.export:
+            started = time.perf_counter()
             summary["policy"] = export_policy(algo.policy, self.task, str(self.out / "policy.pt"))
             if cfg.get("export_formats"):
                 summary["deploy"] = export_all(load_exported(summary["policy"]), self.out, list(cfg.export_formats))
+            summary["export_time_s"] = round(time.perf_counter() - started, 3)
         summary["eval_time_s"] = round(self.eval_time, 3)
         summary["total_time_s"] = round(time.perf_counter() - self._started, 3)   # this process, from Run()
         tmp = self.out / "summary.json.tmp"

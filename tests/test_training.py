@@ -44,7 +44,8 @@ def test_bptt_short_run_learns_and_writes_outputs(tmp_path):
     assert returns[1] > returns[0] + 0.3 and returns[2] > returns[0] + 0.6, f"BPTT did not learn: {returns}"
     assert summary["final_eval_return"] == pytest.approx(returns[-1])
     assert summary["env_steps"] == 20 * 32 * 150
-    for key in ("final_eval_return", "success_rate", "crash_rate", "env_steps", "wall_time_s", "algo", "obs"):
+    for key in ("final_eval_return", "success_rate", "crash_rate", "env_steps", "wall_time_s", "algo", "obs",
+                "video_time_s", "export_time_s"):
         assert key in summary
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk["algo"] == "bptt" and on_disk["obs"] == "state"
