@@ -17,9 +17,11 @@ def _env(n=3, **kw) -> QuadrotorHoverEnv:
     return QuadrotorHoverEnv(num_envs=n, compile=False, **kw)
 
 
-@pytest.mark.parametrize("obs,dim", [("state", 27), ("features", 82)])
-def test_check_env_specs(obs, dim):
-    env = _env(3, obs=obs, randomize=True)
+@pytest.mark.parametrize("obs,dim,name", [("state", 27, "hover"), ("features", 82, "hover"), ("state", 39, "track"),
+                                          ("features", 91, "track")])
+def test_check_env_specs(obs, dim, name):
+    env = _env(3, obs=obs, randomize=True, name=name)
+    assert env.task.name == name
     check_env_specs(env, seed=0)
     td = env.reset()
     assert td["observation"].shape == (3, dim)
