@@ -132,7 +132,7 @@ def compose_task(task: str = "hover", obs: str = "state", quadrotor: str = "exam
     it); ``overrides`` are Hydra overrides of the whole config."""
     # without algo_obs: the task as its own YAML has it, not as a trainer's recipe changes it
     key = ("~algo_obs", f"task={task}", f"obs={obs}", f"quadrotor={quadrotor}", f"camera={camera}", *overrides)
-    if key not in _COMPOSED:                             # composing takes about 0.1 s; tests build hundreds of tasks
+    if key not in _COMPOSED:                  # composing costs more than building the task; tests build hundreds
         _COMPOSED[key] = OmegaConf.to_container(load_config(list(key)), resolve=True)
     full = _COMPOSED[key]
     groups = {g: copy.deepcopy(full[g]) for g in ("task", "quadrotor", "camera", "obs")}
@@ -141,7 +141,8 @@ def compose_task(task: str = "hover", obs: str = "state", quadrotor: str = "exam
             continue
         unknown = sorted(set(extra) - set(groups[group]))
         if unknown:
-            raise ConfigError(f"{group}_overrides.{unknown[0]}", f"not a {group} setting; the keys are {sorted(groups[group])}")
+            raise ConfigError(f"{group}_overrides.{unknown[0]}",
+                              f"not a {group} setting; the keys are {sorted(groups[group])}")
         groups[group].update(copy.deepcopy(dict(extra)))
     top = {k: full.get(k) for k in ("num_envs", "device", "dtype", "seed", "compile")}
     return _build_task(groups["task"], groups["quadrotor"], groups["camera"], groups["obs"], top, num_envs, None,

@@ -58,14 +58,11 @@ def evaluate_exported(path: str | Path, overrides: list[str]) -> dict:
     from quadtorch.config import load_config
     from quadtorch.evaluation.contract import fly_exported, policy_input_size
 
+    from quadtorch.policies.deploy import load_exported
+
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError("policy", f"no exported policy at {str(path)!r}")
-    try:
-        policy = torch.jit.load(str(path), map_location="cpu")
-        n_in = policy_input_size(policy)
-    except (RuntimeError, AttributeError) as e:
-        raise ConfigError("policy", f"{str(path)!r} is not an exported quadtorch policy ({type(e).__name__})") from None
+    policy = load_exported(path)
+    n_in = policy_input_size(policy)
     kind = {27: "state", 82: "features"}.get(n_in)
     if kind is None:
         raise ConfigError("policy", f"{str(path)!r} takes {n_in} values; the contracts have 27 (state) or 82 (features)")

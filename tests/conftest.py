@@ -25,7 +25,8 @@ def load_group(group: str, name: str) -> dict:
     """A fresh (deep-copied) plain dict of ``conf/<group>/<name>.yaml``."""
     key = (group, name)
     if key not in _CFG_CACHE:            # a task config interpolates the observation's delay: compose it
-        _CFG_CACHE[key] = as_container(load_config([f"task={name}"]).task if group == "task" else group_config(group, name))
+        cfg = load_config([f"task={name}"]).task if group == "task" else group_config(group, name)
+        _CFG_CACHE[key] = as_container(cfg)
     return copy.deepcopy(_CFG_CACHE[key])
 
 

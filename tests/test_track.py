@@ -176,7 +176,8 @@ def test_evaluation_reports_tracking_metrics_only_for_moving_targets():
     m = res.metrics()
     assert {"tracking_rmse", "tracking_share"} <= set(m) and res.targets.shape == (51, 8, 3)
     err = (res.positions - res.targets).norm(dim=-1)          # the plotted episodes: error to the reference
-    torch.testing.assert_close(err[~res.crashed[:8].expand(51, 8)], res.position_error[:, :8][~res.crashed[:8].expand(51, 8)])
+    flying = ~res.crashed[:8].expand(51, 8)
+    torch.testing.assert_close(err[flying], res.position_error[:, :8][flying])
     assert 0 < m["tracking_rmse"] < 3 and 0 <= m["tracking_share"] <= 1
     hover_cfg = load_config(["compile=false", "eval.num_envs=8", "task.sim_dt=0.005"])
     hev = Evaluator(hover_cfg.eval, lambda **kw: make_task(hover_cfg, **kw))

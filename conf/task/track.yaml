@@ -13,5 +13,5 @@ start_spread: 0.1          # m, episodes start uniformly within +-start_spread o
 preview: [0.0, 0.2, 0.5]   # s ahead: the observation holds the reference position at these times relative to the vehicle
 obs_position_bound: 2.0    # m, scale of the reference offsets in the observation
 reward:
-  position: 0.5            # the hover reward's form and other weights; a stiffer position term (hover: 0.2)
-                           # halves the tracking error (docs/results.md, "Trajectory tracking")
+  position: 0.5            # the hover reward's form and other weights; a stiffer position term than hover's 0.2
+                           # (docs/results.md, "Trajectory tracking")

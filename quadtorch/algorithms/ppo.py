@@ -158,7 +158,8 @@ class PPO:
         if a.grad != "none":
             raise ConfigError("algo.grad", f"PPO uses no simulator gradients: must be 'none', got {a.grad!r}")
         if task.grad != "none":
-            raise ConfigError("grad", f"PPO needs a task built with grad='none' (no simulator graph), got {task.grad!r}")
+            raise ConfigError("grad", f"PPO needs a task built with grad='none' (no simulator graph), "
+                                      f"got {task.grad!r}")
         self.frames_per_env = _positive_int(a, "frames_per_env")
         self.epochs = _positive_int(a, "epochs")
         self.minibatches = _positive_int(a, "minibatches")

@@ -23,9 +23,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 # tiny eager runs: a case takes seconds
-BASE = ["compile=false", "progress=false", "eval.video=false", "eval.num_envs=16", "policy.hidden=[32,32]", "task.sim_dt=0.005",
-        "eval.long_seconds=1.0", "eval.throw=false", "num_envs=4", "iterations=40", "eval.every=10",
-        "checkpoint_every=2", "seed=5", "threads=1"]
+BASE = ["compile=false", "progress=false", "eval.video=false", "eval.num_envs=16", "policy.hidden=[32,32]",
+        "task.sim_dt=0.005", "eval.long_seconds=1.0", "eval.throw=false", "num_envs=4", "iterations=40",
+        "eval.every=10", "checkpoint_every=2", "seed=5", "threads=1"]
 
 
 def _train(args: list[str], cwd: Path, wait: bool = True):

@@ -16,16 +16,24 @@ from quadtorch.tasks import HoverTask
 
 
 class ContractObserver:
-    """Builds the raw observation of the exported policy's contract from the plant's pose."""
+    """Builds the raw observation of the exported policy's contract from the vehicles' poses
+    (batched ``[N, ...]``): the frame and command histories, newest first. The sensor is ``camera``
+    looking at the ground ``points`` ``[M, 3]``; the command history starts at hover ``[gravity, 0, 0, 0]``.
+    Used by :func:`fly_exported` and by the onboard loop (:mod:`quadtorch.policies.onboard`)."""
 
-    def __init__(self, task: HoverTask, kind: str, frames: int = 5, actions: int = 3):
-        self.task, self.kind, self.n_frames, self.n_actions = task, kind, frames, actions
+    def __init__(self, camera, points: Tensor | None, gravity: float, kind: str, frames: int = 5, actions: int = 3):
+        self.camera, self.points, self.gravity = camera, points, float(gravity)
+        self.kind, self.n_frames, self.n_actions = kind, frames, actions
         self.frames: Tensor | None = None
         self.actions: Tensor | None = None
 
+    @classmethod
+    def for_task(cls, task: HoverTask, kind: str) -> "ContractObserver":
+        return cls(task.camera, task.feature_points, task.params.gravity, kind)
+
     def start(self, p: Tensor, R: Tensor) -> None:
         n = p.shape[0]
-        hover = torch.tensor([self.task.params.gravity, 0.0, 0.0, 0.0], dtype=p.dtype, device=p.device)
+        hover = torch.tensor([self.gravity, 0.0, 0.0, 0.0], dtype=p.dtype, device=p.device)
         self.actions = hover.expand(n, self.n_actions, 4).clone()
         if self.kind == "features":
             f = self._features(p, R)
@@ -33,7 +41,7 @@ class ContractObserver:
 
     def _features(self, p: Tensor, R: Tensor) -> Tensor:
         # the sensor: the 7 ground points through the double-sphere camera, pixels / size * 2 - 1
-        coords, _ = self.task.camera.observe(self.task.feature_points, p, R)
+        coords, _ = self.camera.observe(self.points, p, R)
         return coords
 
     def observe(self, p: Tensor, R: Tensor, v: Tensor) -> Tensor:
@@ -62,7 +70,7 @@ def fly_exported(policy, task: HoverTask, kind: str, initial, steps: int) -> dic
     task.episode_steps = steps              # the crash cost counts the time left of this episode
     task.reset(state=initial)
     q = task.state.quad
-    obs_builder = ContractObserver(task, kind)
+    obs_builder = ContractObserver.for_task(task, kind)
     obs_builder.start(q.p, q.R)
     n = q.p.shape[0]
     alive = torch.ones(n, dtype=torch.bool, device=task.device)

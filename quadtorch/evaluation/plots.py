@@ -48,7 +48,8 @@ def trajectory_figure(result: EvalResult, goal: Sequence[float], dt: float, titl
     ax1.plot(t, err, color="tab:blue", lw=0.3, alpha=0.15)
     ax1.plot(t, np.median(err, axis=1), color="k", lw=2, label="median")
     ax1.plot(t, np.percentile(err, 90, axis=1), color="k", lw=1, ls="--", label="90th percentile")
-    ax1.set_yscale("log"); ax1.set_xlabel("time [s]"); ax1.set_ylabel("|p - p_ref| [m]" if moving else "|p - p_des| [m]")
+    ax1.set_yscale("log"); ax1.set_xlabel("time [s]")
+    ax1.set_ylabel("|p - p_ref| [m]" if moving else "|p - p_des| [m]")
     ax1.set_title(f"position error, {err.shape[1]} episodes")
     ax1.legend(loc="upper right")
     if settle is not None:

@@ -14,6 +14,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from quadtorch.evaluation.evaluate import EvalResult  # noqa: E402
+from quadtorch.utils.checkpoint import write_atomic  # noqa: E402
 
 ARM = 0.15    # m, half-length of the drawn body axes
 
@@ -34,7 +35,7 @@ def trajectory_video(result: EvalResult, path: str | Path, dt: float, goal=None,
 
     With ``camera`` (a :class:`~quadtorch.sensors.DoubleSphereCamera`) and the ground ``points``
     ``[M, 3]`` a second panel shows each vehicle's normalised image of the features."""
-    import imageio.v3 as iio
+    import imageio
 
     if result.attitudes is None:
         raise ValueError("the evaluation kept no attitudes (EvalResult.attitudes): run it with Evaluator.run")
@@ -80,33 +81,36 @@ def trajectory_video(result: EvalResult, path: str | Path, dt: float, goal=None,
             dots.append(axi.plot([], [], "o", color=colors[e % len(colors)], ms=4)[0])
     fig.subplots_adjust(left=0.0, right=0.96, wspace=0.35)
     clock = fig.suptitle("")
-    frames = []
-    for s in steps:
-        for e in range(k):
-            p, R = pos[s, e], att[s, e]
-            trails[e].set_data_3d(pos[:s + 1, e, 0], pos[:s + 1, e, 1], pos[:s + 1, e, 2])
-            for line, axis in ((arms_x[e], R[:, 0]), (arms_y[e], R[:, 1])):
-                a, b = p - ARM * axis, p + ARM * axis
-                line.set_data_3d([a[0], b[0]], [a[1], b[1]], [a[2], b[2]])
-            if image is not None:
-                dots[e].set_data(image[s, e, :, 0], image[s, e, :, 1])
-        down = int((result.crashed.numpy()[:k] & (s >= _crash_steps(result, k))).sum())
-        clock.set_text(f"{title + '   ' if title else ''}t = {s * dt:4.1f} s" + (f"   ({down} crashed)" if down else ""))
-        fig.canvas.draw()
-        frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
-    plt.close(fig)
+    crash_at = _crash_steps(result, k)
     out = _output_path(Path(path))
-    tmp = out.with_name(f"{out.stem}.tmp{out.suffix}")
-    if out.suffix == ".mp4":
-        iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", macro_block_size=1)
-    else:
-        iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0)
-    tmp.replace(out)
-    return out
+    options = dict(fps=fps, codec="libx264", macro_block_size=1) if out.suffix == ".mp4" else \
+        dict(duration=1000.0 / fps, loop=0)
+
+    def write(tmp: Path) -> None:                 # frames go to the encoder one by one, not held in memory
+        with imageio.get_writer(tmp, **options) as writer:
+            for s in steps:
+                for e in range(k):
+                    p, R = pos[s, e], att[s, e]
+                    trails[e].set_data_3d(pos[:s + 1, e, 0], pos[:s + 1, e, 1], pos[:s + 1, e, 2])
+                    for line, axis in ((arms_x[e], R[:, 0]), (arms_y[e], R[:, 1])):
+                        a, b = p - ARM * axis, p + ARM * axis
+                        line.set_data_3d([a[0], b[0]], [a[1], b[1]], [a[2], b[2]])
+                    if image is not None:
+                        dots[e].set_data(image[s, e, :, 0], image[s, e, :, 1])
+                down = int((s >= crash_at).sum())
+                clock.set_text(f"{title + '   ' if title else ''}t = {s * dt:4.1f} s"
+                               + (f"   ({down} crashed)" if down else ""))
+                fig.canvas.draw()
+                writer.append_data(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+    try:
+        return write_atomic(out, write)
+    finally:
+        plt.close(fig)
 
 
 def _crash_steps(result: EvalResult, k: int) -> np.ndarray:
-    """The step at which each of the first ``k`` episodes' position froze (its crash; T + 1 if none)."""
+    """The step at which each of the first ``k`` episodes' position froze (its crash; T + 1 if none),
+    from the plotted positions (frozen at a crash by the evaluator)."""
     pos = result.positions.numpy()[:, :k]
     moved = np.abs(np.diff(pos, axis=0)).sum(-1) > 0                  # [T, k]
     last = np.where(moved.any(0), moved.shape[0] - np.argmax(moved[::-1], axis=0), 0)

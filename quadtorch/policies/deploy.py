@@ -13,7 +13,6 @@ or ``export_all(exported_module, folder)`` from Python.
 from __future__ import annotations
 
 import logging
-import os
 import sys
 from pathlib import Path
 
@@ -21,13 +20,8 @@ import torch
 from torch import Tensor, nn
 
 from quadtorch.errors import ConfigError
-
-def _atomic_write(path: Path, write) -> Path:
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp{path.suffix}")   # torch.export wants the .pt2 suffix
-    write(str(tmp))
-    os.replace(tmp, path)
-    return path
-
+from quadtorch.policies.mlp import ExportedPolicy, mlp
+from quadtorch.utils.checkpoint import write_atomic
 
 def load_exported(path: str | Path) -> nn.Module:
     """An exported TorchScript policy (``policy.pt`` of a run), refused naming ``policy`` if it is not one."""
@@ -145,61 +139,57 @@ def c_header(module: nn.Module, guard: str = "QUADTORCH_POLICY_H") -> str:
     return "".join(parts)
 
 
-class _Plain(nn.Module):
-    """The exported policy's forward as a plain module (torch.export and ONNX trace this)."""
-
-    def __init__(self, module: nn.Module):
-        super().__init__()
-        layers = _layers(module)
-        mods: list[nn.Module] = []
-        for w, b, act in layers:
-            lin = nn.Linear(w.shape[1], w.shape[0])
-            lin.weight.data.copy_(w.float())
-            lin.bias.data.copy_(b.float())
-            mods.append(lin)
-            if act is not None:
-                mods.append({"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}[act]())
-        self.net = nn.Sequential(*mods)
-        for name in ("obs_scale", "obs_offset", "obs_mix_t", "action_low", "action_high"):
-            self.register_buffer(name, getattr(module, name).detach().float().clone())
-
-    def forward(self, raw: Tensor) -> Tensor:
-        u = self.net((raw * self.obs_scale + self.obs_offset) @ self.obs_mix_t)
-        return torch.maximum(torch.minimum(u, self.action_high), self.action_low)
+def _plain(module: nn.Module) -> ExportedPolicy:
+    """The exported policy as an eager :class:`ExportedPolicy` around a plain ``mlp`` (what torch.export
+    and the ONNX exporter trace; a TorchScript module they cannot)."""
+    layers = _layers(module)
+    acts = {act for _, _, act in layers[:-1]}
+    if len(acts) != 1:
+        raise ValueError(f"the hidden layers must share one activation, found {sorted(map(str, acts))}")
+    net = mlp(layers[0][0].shape[1], [w.shape[0] for w, _, _ in layers[:-1]], 4, acts.pop())
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for lin, (w, b, _) in zip(linears, layers):
+            lin.weight.copy_(w.float())
+            lin.bias.copy_(b.float())
+    buf = {name: getattr(module, name).detach().float() for name in
+           ("obs_scale", "obs_offset", "obs_mix_t", "action_low", "action_high")}
+    return ExportedPolicy(net, buf["obs_scale"], buf["obs_offset"], buf["action_low"], buf["action_high"],
+                          buf["obs_mix_t"].T).eval()
 
 
 def export_pt2(module: nn.Module, path: str | Path) -> Path:
     """``torch.export`` program of the policy (batch dimension dynamic), loadable with ``torch.export.load``."""
-    plain = _Plain(module).eval()
+    plain = _plain(module)
     n = int(module.obs_scale.numel())
     batch = torch.export.Dim("batch", min=1, max=1 << 20)
     program = torch.export.export(plain, (torch.zeros(2, n),), dynamic_shapes=({0: batch},))
-    return _atomic_write(Path(path), lambda p: torch.export.save(program, p))
+    return write_atomic(path, lambda p: torch.export.save(program, str(p)))
 
 
 def export_onnx(module: nn.Module, path: str | Path) -> Path:
     """ONNX model of the policy (input ``obs [batch, N_OBS]``, output ``action [batch, 4]``), at the
     installed ``onnx``'s opset."""
     import onnx
-    plain = _Plain(module).eval()
+    plain = _plain(module)
     n = int(module.obs_scale.numel())
     opset = min(onnx.defs.onnx_opset_version(), 18)   # the exporter's tested range
     out = Path(path)
 
-    def write(p: str) -> None:
+    def write(p: Path) -> None:
         # the exporter lists, as warnings, every torchvision operator it cannot register: noise here
         logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
-        torch.onnx.export(plain, (torch.zeros(2, n),), p, input_names=["obs"], output_names=["action"],
+        torch.onnx.export(plain, (torch.zeros(2, n),), str(p), input_names=["obs"], output_names=["action"],
                           dynamic_shapes=({0: torch.export.Dim("batch", min=1, max=1 << 20)},), opset_version=opset,
                           dynamo=True, external_data=False, verbose=False)
-    _atomic_write(out, write)
+    write_atomic(out, write)
     onnx.checker.check_model(onnx.load(str(out)))
     return out
 
 
 def export_c(module: nn.Module, path: str | Path) -> Path:
     text = c_header(module)
-    return _atomic_write(Path(path), lambda p: Path(p).write_text(text))
+    return write_atomic(path, lambda p: p.write_text(text))
 
 
 FORMATS = {"pt2": ("pt2", export_pt2), "onnx": ("onnx", export_onnx), "c": ("h", export_c)}

@@ -144,9 +144,12 @@ def merge_states(mask: Tensor, new: TaskState, old: TaskState) -> TaskState:
 
 
 def _floats(cfg: Mapping[str, Any], key: str, length: int, prefix: str = "task") -> list[float]:
+    """``cfg[key]`` as a list of ``length`` finite numbers, else a :class:`ConfigError` naming ``prefix.key``."""
     try:
         vals = [float(x) for x in cfg[key]]
-    except (TypeError, KeyError):
+        if any(isinstance(x, bool) for x in cfg[key]) or not all(math.isfinite(v) for v in vals):
+            raise ValueError
+    except (TypeError, KeyError, ValueError):
         raise ConfigError(f"{prefix}.{key}", f"must be a list of {length} numbers, got {cfg.get(key)!r}") from None
     if len(vals) != length:
         raise ConfigError(f"{prefix}.{key}", f"must have {length} entries, got {len(vals)}")

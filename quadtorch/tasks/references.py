@@ -8,42 +8,32 @@ decision). Each is one YAML of ``conf/task/reference/``, chosen with ``task/refe
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from abc import ABC, abstractmethod
 from typing import Any, Mapping
 
 import torch
 from torch import Tensor
 
 from quadtorch.errors import ConfigError
+from quadtorch.tasks.hover import _floats, _number
 
 
-def _vector(cfg: Mapping[str, Any], key: str, length: int) -> list[float]:
-    v = cfg.get(key)
-    v = list(v) if isinstance(v, Sequence) and not isinstance(v, str) else v
-    if not isinstance(v, list) or len(v) != length or \
-            not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
-        raise ConfigError(f"task.reference.{key}", f"must be a list of {length} numbers, got {v!r}")
-    return [float(x) for x in v]
+P = "task.reference"      # the config prefix of every key read here
 
 
-def _positive(cfg: Mapping[str, Any], key: str) -> float:
-    v = cfg.get(key)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
-        raise ConfigError(f"task.reference.{key}", f"must be a positive number, got {v!r}")
-    return float(v)
-
-
-class Reference:
+class Reference(ABC):
     """Base of the references: ``noise_dim`` uniform numbers per episode make ``ref [N, ref_dim]``."""
 
     noise_dim = 0
     ref_dim = 0
 
-    def draw(self, uniform: Tensor) -> Tensor:          # [N, noise_dim] -> [N, ref_dim]
-        raise NotImplementedError
+    @abstractmethod
+    def draw(self, uniform: Tensor) -> Tensor:
+        """Per-episode parameters ``[N, ref_dim]`` from uniform noise ``[N, noise_dim]``."""
 
-    def at(self, tau: Tensor, ref: Tensor) -> tuple[Tensor, Tensor]:   # -> position, velocity [N, 3]
-        raise NotImplementedError
+    @abstractmethod
+    def at(self, tau: Tensor, ref: Tensor) -> tuple[Tensor, Tensor]:
+        """Reference position and velocity ``[N, 3]`` at ``tau [N]`` s into the episode."""
 
     def points(self) -> Tensor | None:
         """Every position the reference can take, ``[M, 3]`` (``None``: drawn per episode), for the
@@ -58,8 +48,8 @@ class _Periodic(Reference):
     ref_dim = 1
 
     def __init__(self, cfg: Mapping[str, Any], device: torch.device, dtype: torch.dtype):
-        self.center = torch.tensor(_vector(cfg, "center", 3), device=device, dtype=dtype)
-        self.speed = _positive(cfg, "speed")
+        self.center = torch.tensor(_floats(cfg, "center", 3, P), device=device, dtype=dtype)
+        self.speed = _number(cfg, "speed", P)
         self.random_phase = bool(cfg.get("random_phase", True))
 
     def draw(self, uniform: Tensor) -> Tensor:
@@ -75,8 +65,9 @@ class _Periodic(Reference):
         p, dp = self.shape(s)
         return self.center + p, self.omega * dp
 
-    def shape(self, s: Tensor) -> tuple[Tensor, Tensor]:   # unit-rate curve and its derivative, [N, 3]
-        raise NotImplementedError
+    @abstractmethod
+    def shape(self, s: Tensor) -> tuple[Tensor, Tensor]:
+        """The unit-rate curve and its derivative at parameter ``s [N]``, ``[N, 3]`` each."""
 
 
 class Figure8(_Periodic):
@@ -85,9 +76,9 @@ class Figure8(_Periodic):
 
     def __init__(self, cfg: Mapping[str, Any], device: torch.device, dtype: torch.dtype):
         super().__init__(cfg, device, dtype)
-        sx, sy = _vector(cfg, "size", 2)
+        sx, sy = _floats(cfg, "size", 2, P)
         if not (sx > 0 and sy > 0):
-            raise ConfigError("task.reference.size", f"must be positive, got {[sx, sy]}")
+            raise ConfigError(f"{P}.size", f"must be positive, got {[sx, sy]}")
         self.a, self.b = sx / 2.0, sy
         self.omega = self.speed / math.hypot(self.a, self.b)
 
@@ -103,7 +94,7 @@ class Circle(_Periodic):
 
     def __init__(self, cfg: Mapping[str, Any], device: torch.device, dtype: torch.dtype):
         super().__init__(cfg, device, dtype)
-        self.radius = _positive(cfg, "radius")
+        self.radius = _number(cfg, "radius", P)
         self.omega = self.speed / self.radius
 
     def shape(self, s: Tensor) -> tuple[Tensor, Tensor]:
@@ -118,16 +109,13 @@ class Waypoints(Reference):
     segments flown at constant ``speed`` from the first one; the reference stops at the last."""
 
     def __init__(self, cfg: Mapping[str, Any], device: torch.device, dtype: torch.dtype):
-        count = cfg.get("count")
-        if isinstance(count, bool) or not isinstance(count, int) or count < 2:
-            raise ConfigError("task.reference.count", f"must be an integer of at least 2, got {count!r}")
-        self.count = count
-        self.low = torch.tensor(_vector(cfg, "low", 3), device=device, dtype=dtype)
-        self.high = torch.tensor(_vector(cfg, "high", 3), device=device, dtype=dtype)
+        self.count = _number(cfg, "count", P, integer=True, minimum=2, strict=False)
+        self.low = torch.tensor(_floats(cfg, "low", 3, P), device=device, dtype=dtype)
+        self.high = torch.tensor(_floats(cfg, "high", 3, P), device=device, dtype=dtype)
         if not bool((self.high >= self.low).all()):
-            raise ConfigError("task.reference.high", "must be at least task.reference.low on every axis")
-        self.speed = _positive(cfg, "speed")
-        self.noise_dim = self.ref_dim = 3 * count
+            raise ConfigError(f"{P}.high", "must be at least task.reference.low on every axis")
+        self.speed = _number(cfg, "speed", P)
+        self.noise_dim = self.ref_dim = 3 * self.count
 
     def draw(self, uniform: Tensor) -> Tensor:
         n = uniform.shape[0]
@@ -162,5 +150,5 @@ def make_reference(cfg: Mapping[str, Any], device: torch.device, dtype: torch.dt
     """The reference named by ``cfg["type"]`` (``conf/task/reference/*.yaml``)."""
     kind = cfg.get("type") if isinstance(cfg, Mapping) else None
     if kind not in REFERENCES:
-        raise ConfigError("task.reference.type", f"must be one of {sorted(REFERENCES)}, got {kind!r}")
+        raise ConfigError(f"{P}.type", f"must be one of {sorted(REFERENCES)}, got {kind!r}")
     return REFERENCES[kind](cfg, device, dtype)

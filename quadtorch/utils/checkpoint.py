@@ -13,7 +13,7 @@ import os
 import warnings
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -26,6 +26,19 @@ VERSION = 1
 def tmp_name(path: Path) -> Path:
     """The temporary file a write of ``path`` goes through (this process's own)."""
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def write_atomic(path: str | Path, write: Callable[[Path], None]) -> Path:
+    """``write(tmp)`` to this process's temporary file beside ``path`` (``.<stem>.<pid>.tmp<suffix>``: the
+    suffix kept for writers that choose their format by it), then renamed over ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
@@ -50,7 +63,7 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
 def remove_stray_tmp(folder: str | Path) -> list[Path]:
     """Delete temporary files that killed writes left in ``folder`` (call it holding the folder's lock)."""
     removed = []
-    for p in Path(folder).glob(".*.tmp"):
+    for p in [*Path(folder).glob(".*.tmp"), *Path(folder).glob(".*.tmp.*")]:
         p.unlink(missing_ok=True)
         removed.append(p)
     for p in Path(folder).glob("*.tmp"):       # curve.csv.tmp, summary.json.tmp and older checkpoints' <name>.tmp
