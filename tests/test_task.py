@@ -535,3 +535,25 @@ def test_task_full_gradient_gradcheck():
         return torch.cat([torch.cat((o.reward.unsqueeze(-1), o.obs[:, :15]), dim=-1) for o in outs], dim=-1)
 
     assert torch.autograd.gradcheck(two_steps, (a.requires_grad_(),), eps=1e-6, atol=1e-7, rtol=1e-5)
+
+
+def test_snapshot_from_before_the_ref_field_unpickles_and_restores():
+    """Checkpoints of earlier versions pickled a six-field TaskState: they must load and resume."""
+    import io
+    import pickle
+
+    from quadtorch.tasks.hover import TaskState
+
+    task = make_task(num_envs=3)
+    snap = task.state_snapshot()
+    old = TaskState.__new__(TaskState, *snap[:6])          # what unpickling an old snapshot calls
+    restored = pickle.loads(pickle.dumps(old))
+    assert restored.ref is None
+    other = make_task(num_envs=3)
+    other.restore_state(restored)
+    assert torch.equal(other.state.quad.p, snap.quad.p)
+    assert other.state.ref.shape == snap.ref.shape
+    buf = io.BytesIO()
+    torch.save({"s": old}, buf)
+    buf.seek(0)
+    assert torch.load(buf, weights_only=False)["s"].ref is None

@@ -43,7 +43,9 @@ class TaskState(NamedTuple):
     t: Tensor             # [N] steps since the episode began
     thrust_scale: Tensor  # [N, 1]
     drag_scale: Tensor    # [N, 3]
-    ref: Tensor           # [N, K] per-episode parameters of the task's target (hover: K = 0; track: the reference)
+    # [N, K] per-episode parameters of the task's target (hover: K = 0; track: the reference); the
+    # default lets checkpoints written before this field existed unpickle (restore_state fills it)
+    ref: Tensor | None = None
 
 
 class StepOutput(NamedTuple):
@@ -635,8 +637,8 @@ class HoverTask:
     def restore_state(self, state: TaskState) -> None:
         """Continue from a :meth:`state_snapshot` (moved to this task's device and dtype)."""
         ref = self.state
-        if len(state) < len(TaskState._fields):      # a snapshot of before the task's ``ref`` field (hover: empty)
-            state = TaskState(*state, ref=ref.ref)
+        if state.ref is None:                 # a snapshot of before the task's ``ref`` field (hover: empty)
+            state = state._replace(ref=ref.ref)
         self.state = _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
 
     def detach_(self) -> None:
