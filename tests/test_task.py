@@ -557,3 +557,72 @@ def test_snapshot_from_before_the_ref_field_unpickles_and_restores():
     torch.save({"s": old}, buf)
     buf.seek(0)
     assert torch.load(buf, weights_only=False)["s"].ref is None
+
+
+# ------------------------------------------------------------------ the pure interface
+def _states_equal(a, b) -> bool:
+    from quadtorch.tasks.hover import _map_state
+    same = []
+    _map_state(lambda x, y: same.append(torch.equal(x, y)) or x, a, b)
+    return all(same)
+
+
+def test_initial_state_is_pure_and_seeded_by_its_generator():
+    task = make_task(num_envs=4, randomize=True)
+    before, rng = task.state, task.generator.get_state()
+    a = task.initial_state(torch.Generator().manual_seed(3))
+    b = task.initial_state(torch.Generator().manual_seed(3), init="throw")
+    c = task.initial_state(torch.Generator().manual_seed(3), n=7)
+    assert task.state is before and torch.equal(task.generator.get_state(), rng)
+    assert _states_equal(a, task.initial_state(torch.Generator().manual_seed(3)))
+    assert not torch.equal(a.quad.v, b.quad.v)
+    assert c.quad.p.shape == (7, 3)
+    with pytest.raises(ConfigError, match="init"):
+        task.initial_state(torch.Generator(), init="sideways")
+
+
+def test_transition_is_pure_and_matches_the_stateful_step():
+    task = make_task(num_envs=3)
+    s0 = task.initial_state(torch.Generator().manual_seed(1))
+    u = task.u_hover.expand(3, 4).clone() + 0.1
+    s1, out = task.transition(s0, u)                       # no generator: no reset
+    assert task.state is not s1 and int(s1.t.max()) == 1
+    task.reset(state=s0)
+    ref = task.step(u, auto_reset=False)
+    assert _states_equal(task.state, s1)
+    assert torch.equal(ref.obs, out.obs) and torch.equal(ref.reward, out.reward)
+    with pytest.raises(ValueError, match="action"):
+        task.transition(s0, u[:2])
+
+
+def test_transition_auto_resets_from_the_given_generator_only():
+    task = make_task(num_envs=2, task_overrides={"episode_steps": 2})
+    s0, _ = task.transition(task.initial_state(torch.Generator().manual_seed(1)), task.u_hover.expand(2, 4).clone())
+    u = task.u_hover.expand(2, 4).clone()
+    rng = task.generator.get_state()
+    s1, out = task.transition(s0, u, torch.Generator().manual_seed(9))
+    assert bool(out.truncated.all()) and int(s1.t.max()) == 0      # every episode ended and restarted
+    s1b, _ = task.transition(s0, u, torch.Generator().manual_seed(9))
+    assert _states_equal(s1, s1b)
+    assert torch.equal(task.generator.get_state(), rng)              # the task's own stream untouched
+    s2, _ = task.transition(s0, u)
+    assert int(s2.t.min()) == 2                                      # without one: left where it ended
+
+
+def test_bptt_holds_its_own_state_and_generator():
+    from quadtorch.algorithms.bptt import BPTT
+    from quadtorch.config import load_config
+    from quadtorch.training import build_policy
+
+    cfg = load_config(["algo=bptt", "obs=features", "compile=false", "num_envs=3", "algo.window=2",
+                       "task.episode_steps=4", "policy.hidden=[8]"])
+    task = make_task(num_envs=3, obs="features", grad="lagged")
+    algo = BPTT(cfg, task, build_policy(cfg, task))
+    state, rng = task.state, task.generator.get_state()
+    algo.train_iteration(0)
+    assert task.state is state and torch.equal(task.generator.get_state(), rng)
+    assert int(algo.state.t.max()) == 2
+    snap = algo.state_dict()
+    assert "task_state" in snap                       # the next window continues these episodes
+    algo.train_iteration(1)
+    assert int(algo.state.t.max()) == 4

@@ -11,7 +11,7 @@ from torch import Tensor
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
-from quadtorch.tasks import HoverTask
+from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state
 
 
 def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key: str = "algo.lr_schedule"):
@@ -49,6 +49,10 @@ class BPTT:
     Each environment's return counts its rewards until its episode ends inside the window (the
     crash cost covers the rest of a crashed episode); when the window is the whole training
     episode every iteration starts from fresh initial states.
+
+    The trainer holds the episodes' state and its own random generator and drives the task's pure
+    interface (``task.initial_state``, ``task.transition``); the task object is not changed. The
+    generator starts as a copy of the task's, so the draws are those of the task's own stream.
     """
 
     name = "bptt"
@@ -79,7 +83,9 @@ class BPTT:
         self.boundary_margin = float(b.get("margin", 0.0))
         if self.boundary_weight < 0 or (self.boundary_weight > 0 and not self.boundary_margin > 0):
             raise ConfigError("algo.boundary", f"weight must be >= 0 and margin > 0, got {dict(b)}")
-        self._started = False
+        self.generator = torch.Generator(device=task.device)
+        self.generator.set_state(task.generator.get_state())
+        self.state: TaskState | None = None       # the episodes in flight (None: start fresh ones)
 
     # ------------------------------------------------------------------
     def act(self, obs: Tensor) -> Tensor:
@@ -95,42 +101,41 @@ class BPTT:
     def _continues_episodes(self) -> bool:
         """The next window continues the episodes in flight (a window shorter than an episode, after
         the first one) instead of starting fresh ones."""
-        return self.window < self.task.episode_steps and self._started
+        return self.window < self.task.episode_steps and self.state is not None
 
     def rollout(self, steps: int | None = None, grad: str | None = None) -> Tensor:
         """Differentiable returns ``[N]`` of one window (the auxiliary boundary cost included) with
         gradient mode ``grad`` (``algo.grad`` when ``None``)."""
-        task = self.task
+        task, policy = self.task, self.policy
         grad = self.grad_mode if grad is None else grad
-        steps = self.window if steps is None else steps
-        if not self._continues_episodes:
-            task.reset()
+        if self._continues_episodes:
+            state = detach_state(self.state)
         else:
-            task.detach_()
-        self._started = True
-        obs = task.observe(task.state)
+            state = task.initial_state(self.generator)
+        obs = task.observe(state)
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
         alive = torch.ones(task.num_envs, dtype=torch.bool, device=task.device)
-        for _ in range(steps):
-            out = task.step(self.policy(obs), auto_reset=True, grad=grad)
+        for _ in range(self.window if steps is None else steps):
+            state, out = task.transition(state, policy(obs), self.generator, grad)   # auto-reset from ours
             r = out.reward
             if self.boundary_weight > 0:
                 r = r - self.boundary_cost(out.next_quad.p)
             ret = ret + torch.where(alive, r, torch.zeros_like(r))
             alive = alive & ~(out.terminated | out.truncated)
             obs = out.obs
+        self.state = state
         return ret
 
     def warmup(self) -> None:
         """Run the compiled step forward and backward once per gradient mode (no parameter update)."""
-        state = self.task.generator.get_state()
+        rng = self.generator.get_state()
         modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
         for mode in modes:
             ret = self.rollout(steps=2, grad=mode)
             (-ret.mean()).backward()
             self.optimizer.zero_grad(set_to_none=True)
-        self.task.generator.set_state(state)
-        self._started = False
+            self.state = None
+        self.generator.set_state(rng)
 
     def grad_for(self, iteration: int) -> str:
         """Gradient mode of an iteration (``algo.grad``, or ``full`` from ``algo.grad_full_from`` on)."""
@@ -162,17 +167,15 @@ class BPTT:
     # ------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         state = {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
-                 "scheduler": self.scheduler.state_dict(), "task_rng": self.task.generator.get_state(),
-                 "started": self._started}
+                 "scheduler": self.scheduler.state_dict(), "task_rng": self.generator.get_state()}
         if self._continues_episodes:            # the next window goes on with these episodes
-            state["task_state"] = self.task.state_snapshot()
+            state["task_state"] = copy_state(self.state)
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy.load_state_dict(state["policy"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
-        self.task.generator.set_state(state["task_rng"])
-        self._started = bool(state.get("started", False))
-        if "task_state" in state:
-            self.task.restore_state(state["task_state"])
+        self.generator.set_state(state["task_rng"])
+        self.state = self.task.conform_state(state["task_state"]) if "task_state" in state else None
+

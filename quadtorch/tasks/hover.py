@@ -329,11 +329,12 @@ class HoverTask:
         return self.params.hover_motor_speed
 
     # ------------------------------------------------------------------ reset
-    def _draw_noise(self, n: int, init: str) -> tuple[Tensor, Tensor]:
+    def _draw_noise(self, n: int, init: str, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
         # the pure distributions keep their random stream; a task's reference draws the last columns
+        g_ = self.generator if generator is None else generator
         width = _N_UNIFORM + (1 if init == "mix" else 0) + self.reference_noise_dim
-        u = torch.rand(n, width, generator=self.generator, device=self.device, dtype=self.dtype)
-        g = torch.randn(n, _N_NORMAL, generator=self.generator, device=self.device, dtype=self.dtype)
+        u = torch.rand(n, width, generator=g_, device=self.device, dtype=self.dtype)
+        g = torch.randn(n, _N_NORMAL, generator=g_, device=self.device, dtype=self.dtype)
         return u, g
 
     def _reset_from_noise(self, uniform: Tensor, normal: Tensor, dist: "InitDistribution | InitMixture") -> TaskState:
@@ -393,13 +394,18 @@ class HoverTask:
         return TaskState(quad, u_hist, features, torch.zeros(n, dtype=torch.long, device=self.device),
                          thrust_scale, drag_scale, ref)
 
-    def sample_initial(self, n: int | None = None, init: str | None = None) -> TaskState:
-        """Draw ``n`` initial states from the ``init`` distribution (default: the task's)."""
+    def initial_state(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
+        """Pure reset: ``n`` (default ``num_envs``) initial states of the ``init`` distribution
+        (default: the task's) drawn from ``generator``; the task's own :attr:`state` is untouched."""
         init = self.init if init is None else init
         if init not in INIT_MODES:
             raise ConfigError("init", f"must be one of {INIT_MODES}, got {init!r}")
-        uniform, normal = self._draw_noise(self.num_envs if n is None else n, init)
+        uniform, normal = self._draw_noise(self.num_envs if n is None else n, init, generator)
         return self._sample_fn(uniform, normal, self.init_distributions[init])
+
+    def sample_initial(self, n: int | None = None, init: str | None = None) -> TaskState:
+        """Draw ``n`` initial states from the ``init`` distribution with the task's own generator."""
+        return self.initial_state(self.generator, n, init)
 
     def state_from(self, p: Tensor, R: Tensor, v: Tensor | None = None, omega: Tensor | None = None) -> TaskState:
         """A task state from given poses (and velocities), without randomisation (nominal vehicle)."""
@@ -614,8 +620,20 @@ class HoverTask:
         the gradient mode of this step (``simple``, ``lagged``, ``full``, ``none``; ``None``: the
         task's own, :attr:`grad`): a trainer passes its mode per call instead of changing the task.
         """
-        if action.shape != (self.num_envs, 4):
-            raise ValueError(f"action: expected shape [{self.num_envs}, 4], got {list(action.shape)}")
+        self.state, out = self.transition(self.state, action, self.generator if auto_reset else None, grad)
+        return out
+
+    def transition(self, state: TaskState, action: Tensor, generator: torch.Generator | None = None,
+                   grad: str | None = None) -> tuple[TaskState, StepOutput]:
+        """Pure step: ``(state, action) -> (next state, output)``; the task's own :attr:`state` is
+        untouched.
+
+        With a ``generator`` the episodes that end restart from initial states drawn from it
+        (auto-reset); without one they are left where they ended (the caller decides). ``grad`` is
+        the gradient mode of this step (``None``: the task's own)."""
+        n = state.t.shape[0]
+        if action.shape != (n, 4):
+            raise ValueError(f"action: expected shape [{n}, 4], got {list(action.shape)}")
         if action.dtype != self.dtype or action.device != self.device:
             raise ValueError(f"action: expected dtype {self.dtype} on {self.device}, got {action.dtype} on {action.device}")
         if self.check_finite and not bool(torch.isfinite(action).all()):
@@ -625,26 +643,39 @@ class HoverTask:
             check_grad_mode(grad)
         if (self.grad if grad is None else grad) == "none":
             action = action.detach()          # grad="none": no graph at all, not even through the action terms
-        noise = self._draw_noise(self.num_envs, self.init) if auto_reset else None
-        nxt, obs, reward, terminated, truncated, quad = self._step_fn(self.state, action, noise, grad)
-        self.state = nxt
-        return StepOutput(obs, reward, terminated, truncated, quad)
+        noise = None if generator is None else self._draw_noise(n, self.init, generator)
+        nxt, obs, reward, terminated, truncated, quad = self._step_fn(state, action, noise, grad)
+        return nxt, StepOutput(obs, reward, terminated, truncated, quad)
 
     def state_snapshot(self) -> TaskState:
         """A detached copy of the current state (what a checkpoint keeps of the episodes in flight)."""
-        return _map_state(lambda x: x.detach().clone(), self.state)
+        return copy_state(self.state)
 
-    def restore_state(self, state: TaskState) -> None:
-        """Continue from a :meth:`state_snapshot` (moved to this task's device and dtype)."""
+    def conform_state(self, state: TaskState) -> TaskState:
+        """A stored state (a checkpoint's snapshot) on this task's device and dtype, with the
+        fields of older snapshots filled in; pure."""
         ref = self.state
         if state.ref is None:                 # a snapshot of before the task's ``ref`` field (hover: empty)
             state = state._replace(ref=ref.ref)
-        self.state = _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
+        return _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
+
+    def restore_state(self, state: TaskState) -> None:
+        """Continue from a :meth:`state_snapshot`."""
+        self.state = self.conform_state(state)
 
     def detach_(self) -> None:
         """Cut the autograd history of the current state (start of a new training window)."""
-        s = self.state
-        self.state = s._replace(quad=s.quad.detach(), u_hist=s.u_hist.detach(), features=s.features.detach())
+        self.state = detach_state(self.state)
+
+
+def copy_state(state: TaskState) -> TaskState:
+    """A detached copy of ``state`` (for a checkpoint)."""
+    return _map_state(lambda x: x.detach().clone(), state)
+
+
+def detach_state(state: TaskState) -> TaskState:
+    """``state`` without its autograd history (the start of a new training window)."""
+    return _map_state(lambda x: x.detach(), state)
 
 
 def _raise_recompile_limit(limit: int = 256) -> None:
