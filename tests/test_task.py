@@ -497,6 +497,8 @@ def test_invalid_task_arguments(kwargs, key):
     ("quadrotor", {"inertia": [1e-4, 1e-4]}, "quadrotor.inertia"),
     ("quadrotor", {"thrust_max": 0.1}, "quadrotor.thrust_max"),
     ("quadrotor", {"motor_speed_min": 5000.0}, "quadrotor.motor_speed_min"),
+    ("quadrotor", {"rate_limits": [6.0, 0.0, 4.0]}, "quadrotor.rate_limits"),
+    ("quadrotor", {"rate_limits": [6.0, 6.0]}, "quadrotor.rate_limits"),
     ("task", {"sim_dt": 0.003}, "task.dt"),
     ("task", {"init": "drop"}, "task.init"),
     ("task", {"goal": [0.0, 0.0, 5.0]}, "task.goal"),
@@ -626,3 +628,15 @@ def test_bptt_holds_its_own_state_and_generator():
     assert "task_state" in snap                       # the next window continues these episodes
     algo.train_iteration(1)
     assert int(algo.state.t.max()) == 4
+
+
+def test_rate_limits_are_the_vehicles_and_old_configs_still_load():
+    task_cfg, quad_cfg = load_group("task", "hover"), load_group("quadrotor", "example")
+    assert "action" not in task_cfg
+    quad_cfg["rate_limits"] = [3.0, 2.0, 1.0]
+    task = HoverTask(task_cfg, quad_cfg, None, 2, delay=0.03, compile=False)
+    assert task.action_high[1:].tolist() == [3.0, 2.0, 1.0] and task.action_low[1:].tolist() == [-3.0, -2.0, -1.0]
+    del quad_cfg["rate_limits"]                        # a config stored by an earlier version
+    task_cfg["action"] = {"rate_limits": [6.0, 6.0, 4.0]}
+    old = HoverTask(task_cfg, quad_cfg, None, 2, delay=0.03, compile=False)
+    assert old.action_high[1:].tolist() == [6.0, 6.0, 4.0]

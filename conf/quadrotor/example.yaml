@@ -18,6 +18,7 @@ kappa: 0.008                    # m, yaw torque per thrust
 thrust_min: null                # N per rotor; null means k_f * motor_speed_min^2
 thrust_max: 3.5                 # N per rotor
 rate_gains: [20.0, 20.0, 41.0]  # K of the body-rate controller, 1/s
+rate_limits: [6.0, 6.0, 4.0] # rad/s, the body rates a policy may command (wx, wy, wz)
 drag:
   air_density: 1.2              # kg/m^3
   drag_coefficients: [1.04, 1.04, 1.04]

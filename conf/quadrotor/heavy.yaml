@@ -18,6 +18,7 @@ kappa: 0.022
 thrust_min: null
 thrust_max: 8.5
 rate_gains: [20.0, 20.0, 41.0]
+rate_limits: [6.0, 6.0, 4.0] # rad/s, the body rates a policy may command (wx, wy, wz)
 drag:
   air_density: 1.2
   drag_coefficients: [1.04, 1.04, 1.04]

@@ -26,9 +26,8 @@ init_distributions:
     tilt_scale: 0.3
     vel_std: 2.0
     omega_std: 2.0
-action:
-  rate_limits: [6.0, 6.0, 4.0]  # rad/s, body rates
-  # collective thrust bounds are derived from the vehicle: [4 f_min/m, 4 f_max/m]
+# action bounds are the vehicle's: body rates quadrotor.rate_limits, collective thrust
+# [4 f_min/m, 4 f_max/m] from its rotors
 obs_velocity_bound: 10.0        # m/s, velocity scaling of the state observation
 feature_frames: 5               # current + 4 previous frames in the feature observation
 # How the policy sees those frames (the same 70 values, linearly re-expressed):

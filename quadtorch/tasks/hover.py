@@ -255,9 +255,14 @@ class HoverTask:
 
         # action bounds [c, wx, wy, wz]
         c_lo, c_hi = self.params.collective_thrust_bounds
-        rates = _floats(task_cfg["action"], "rate_limits", 3, "task.action")
+        if "rate_limits" in quad_cfg:
+            rates = _floats(quad_cfg, "rate_limits", 3, "quadrotor")
+            rates_key = "quadrotor.rate_limits"
+        else:                                 # configs stored before the limits moved to the vehicle
+            rates = _floats(task_cfg["action"], "rate_limits", 3, "task.action")
+            rates_key = "task.action.rate_limits"
         if any(r <= 0 for r in rates):
-            raise ConfigError("task.action.rate_limits", f"must be positive, got {rates}")
+            raise ConfigError(rates_key, f"must be positive, got {rates}")
         self.action_low = torch.tensor([c_lo] + [-r for r in rates], **t)
         self.action_high = torch.tensor([c_hi] + rates, **t)
         self.u_hover = torch.tensor([self.params.gravity, 0.0, 0.0, 0.0], **t)
