@@ -8,6 +8,14 @@ randomize: true          # per-episode domain randomisation of thrust and drag
 randomization:
   thrust_scale: [0.95, 1.05]
   drag_scale: [0.5, 1.5]  # per axis
+noise:                   # observation noise, drawn each step from the step's generator (0: off, the paper's task)
+  position: 0.0          # m, std per axis (state observation)
+  attitude: 0.0          # rad, std per axis of a random rotation of R (state observation)
+  velocity: 0.0          # m/s, std per axis (state observation)
+  pixel: 0.0             # px, std per image coordinate (feature observation)
+  dropout: 0.0           # probability per feature and frame that the detector loses it ...
+  dropout_value: -1.0    # ... and reports these normalised coordinates instead
+  outlier: 0.0           # probability per feature and frame of a wild reading, uniform in the image
 box_low: [-5.0, -5.0, 0.0]
 box_high: [5.0, 5.0, 3.0]
 goal: [0.0, 0.0, 1.0]

@@ -20,6 +20,7 @@ from quadtorch.dynamics.model import check_grad_mode
 from quadtorch.dynamics.params import rate_loop_spectral_radius
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.sensors import DoubleSphereCamera
+from quadtorch.tasks.noise import ObservationNoise
 from quadtorch.tasks.registry import register_task
 from quadtorch.tasks.reward import HoverReward
 from quadtorch.utils.rotations import euler_zyx_to_matrix
@@ -46,6 +47,7 @@ class TaskState(NamedTuple):
     # [N, K] per-episode parameters of the task's target (hover: K = 0; track: the reference); the
     # default lets checkpoints written before this field existed unpickle (restore_state fills it)
     ref: Tensor | None = None
+    obs_noise: Tensor | None = None   # [N, 9] this step's state-observation noise (0 wide when off), see tasks/noise.py
 
 
 class StepOutput(NamedTuple):
@@ -295,6 +297,8 @@ class HoverTask:
         self.difference_gain = float(task_cfg["feature_difference_gain"])
         if not self.difference_gain > 0:
             raise ConfigError("task.feature_difference_gain", f"must be positive, got {self.difference_gain}")
+        self.noise = ObservationNoise.from_config(task_cfg.get("noise"))
+        self._obs_noise_dim = self.noise.state_dim(obs)
         self._obs_affine = self.observation_affine()
         mix = self.observation_mix()
         self._obs_mix_t = None if mix is None else mix.T.contiguous()
@@ -397,7 +401,7 @@ class HoverTask:
         if ref is None:
             ref = torch.zeros(n, 0, **t)
         return TaskState(quad, u_hist, features, torch.zeros(n, dtype=torch.long, device=self.device),
-                         thrust_scale, drag_scale, ref)
+                         thrust_scale, drag_scale, ref, torch.zeros(n, self._obs_noise_dim, **t))
 
     def initial_state(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         """Pure reset: ``n`` (default ``num_envs``) initial states of the ``init`` distribution
@@ -464,7 +468,8 @@ class HoverTask:
     def raw_observation(self, state: TaskState) -> Tensor:
         """Unscaled observation ``[N, obs_dim]``: physical units (state) or normalised pixels (features)."""
         if self.obs_mode == "state":
-            return self.raw_state_observation(state)
+            return self._state_observation(state, *ObservationNoise.apply_state(
+                state.quad.p, state.quad.R, state.quad.v, state.obs_noise))
         n = state.t.shape[0]
         actions = state.u_hist[:, : self.n_actions_obs].reshape(n, -1)
         return torch.cat((state.features.reshape(n, -1), self.target_observation(state, privileged=False), actions),
@@ -473,10 +478,13 @@ class HoverTask:
     def raw_state_observation(self, state: TaskState) -> Tensor:
         """The state task's unscaled observation ``[p, vec(R), v, target block, last actions]`` in any
         obs mode (what a state-based teacher policy flies on, see :mod:`quadtorch.algorithms.distill`;
-        the target block is empty for hover)."""
-        n = state.t.shape[0]
+        the target block is empty for hover); always noise-free."""
         q = state.quad
-        return torch.cat((q.p, q.R.reshape(n, 9), q.v, self.target_observation(state, privileged=True),
+        return self._state_observation(state, q.p, q.R, q.v)
+
+    def _state_observation(self, state: TaskState, p: Tensor, R: Tensor, v: Tensor) -> Tensor:
+        n = state.t.shape[0]
+        return torch.cat((p, R.reshape(n, 9), v, self.target_observation(state, privileged=True),
                           state.u_hist[:, : self.n_actions_obs].reshape(n, -1)), dim=-1)
 
     def target_observation(self, state: TaskState, privileged: bool) -> Tensor:
@@ -576,12 +584,14 @@ class HoverTask:
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
 
     def step_core(self, state: TaskState, action: Tensor, noise: tuple[Tensor, Tensor] | None,
-                  grad: str | None = None) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
+                  grad: str | None = None, obs_rand: tuple[Tensor, Tensor] | None = None
+                  ) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
         """Pure step: ``(state, action, reset noise or None) -> (state', obs', reward, terminated, truncated, quad')``.
 
         ``noise`` is the ``(uniform, normal)`` draw of :meth:`_draw_noise`: the environments that end
         restart from the initial states it maps to (in the same compiled graph as the step).
-        ``grad``: the gradient mode of this step (``None``: the task's)."""
+        ``grad``: the gradient mode of this step (``None``: the task's). ``obs_rand``: the
+        observation noise's draw (:meth:`ObservationNoise.draw`), ``None`` when it is off."""
         u = self.clip_action(action)
         u_prev = state.u_hist[:, 0]
         hist = torch.cat((u.unsqueeze(1), state.u_hist[:, :-1]), dim=1)          # hist[:, j] = u_{t-j}
@@ -609,11 +619,19 @@ class HoverTask:
             features = torch.cat((frame.unsqueeze(1), state.features[:, :-1]), dim=1)
         else:
             features = state.features
-        nxt = TaskState(quad, hist, features, t_next, state.thrust_scale, state.drag_scale, state.ref)
+        nxt = TaskState(quad, hist, features, t_next, state.thrust_scale, state.drag_scale, state.ref,
+                        state.obs_noise)
         if noise is not None:
             fresh = self._reset_from_noise(noise[0], noise[1], self.init_distributions[self.init])
             done = terminated | truncated
             nxt = merge_states(done, fresh, nxt)
+        if obs_rand is not None:              # measured, not true: the newest frame, or this step's state noise
+            if self.obs_mode == "state":
+                nxt = nxt._replace(obs_noise=self.noise.state_noise(obs_rand[0]))
+            else:
+                size = (self.camera.width, self.camera.height)
+                frame = self.noise.noisy_frame(nxt.features[:, 0], obs_rand[0], obs_rand[1], size)
+                nxt = nxt._replace(features=torch.cat((frame.unsqueeze(1), nxt.features[:, 1:]), dim=1))
         return nxt, self.observe(nxt), reward, terminated, truncated, quad
 
     def step(self, action: Tensor, auto_reset: bool = True, grad: str | None = None) -> StepOutput:
@@ -625,18 +643,22 @@ class HoverTask:
         the gradient mode of this step (``simple``, ``lagged``, ``full``, ``none``; ``None``: the
         task's own, :attr:`grad`): a trainer passes its mode per call instead of changing the task.
         """
-        self.state, out = self.transition(self.state, action, self.generator if auto_reset else None, grad)
+        self.state, out = self.transition(self.state, action, self.generator, grad, auto_reset=auto_reset)
         return out
 
     def transition(self, state: TaskState, action: Tensor, generator: torch.Generator | None = None,
-                   grad: str | None = None) -> tuple[TaskState, StepOutput]:
+                   grad: str | None = None, auto_reset: bool | None = None) -> tuple[TaskState, StepOutput]:
         """Pure step: ``(state, action) -> (next state, output)``; the task's own :attr:`state` is
         untouched.
 
-        With a ``generator`` the episodes that end restart from initial states drawn from it
-        (auto-reset); without one they are left where they ended (the caller decides). ``grad`` is
-        the gradient mode of this step (``None``: the task's own)."""
+        With ``auto_reset`` (default: when a ``generator`` is given) the episodes that end restart
+        from initial states drawn from ``generator``; otherwise they are left where they ended (the
+        caller decides). Observation noise, when configured, is drawn from ``generator`` too.
+        ``grad`` is the gradient mode of this step (``None``: the task's own)."""
         n = state.t.shape[0]
+        auto_reset = generator is not None if auto_reset is None else bool(auto_reset)
+        if generator is None and (auto_reset or self.noise.active(self.obs_mode)):
+            raise ValueError("generator: needed for " + ("auto-reset" if auto_reset else "the observation noise"))
         if action.shape != (n, 4):
             raise ValueError(f"action: expected shape [{n}, 4], got {list(action.shape)}")
         if action.dtype != self.dtype or action.device != self.device:
@@ -648,8 +670,10 @@ class HoverTask:
             check_grad_mode(grad)
         if (self.grad if grad is None else grad) == "none":
             action = action.detach()          # grad="none": no graph at all, not even through the action terms
-        noise = None if generator is None else self._draw_noise(n, self.init, generator)
-        nxt, obs, reward, terminated, truncated, quad = self._step_fn(state, action, noise, grad)
+        noise = self._draw_noise(n, self.init, generator) if auto_reset else None
+        obs_rand = None if generator is None else self.noise.draw(
+            self.obs_mode, n, self.feature_points.shape[0], generator, self.device, self.dtype)
+        nxt, obs, reward, terminated, truncated, quad = self._step_fn(state, action, noise, grad, obs_rand)
         return nxt, StepOutput(obs, reward, terminated, truncated, quad)
 
     def state_snapshot(self) -> TaskState:
@@ -662,6 +686,8 @@ class HoverTask:
         ref = self.state
         if state.ref is None:                 # a snapshot of before the task's ``ref`` field (hover: empty)
             state = state._replace(ref=ref.ref)
+        if state.obs_noise is None:           # ... or of before the observation noise
+            state = state._replace(obs_noise=torch.zeros_like(ref.obs_noise[:1]).expand(state.t.shape[0], -1).clone())
         return _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
 
     def restore_state(self, state: TaskState) -> None:

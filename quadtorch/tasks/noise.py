@@ -1,0 +1,108 @@
+"""Observation noise: what a motion-capture system or a feature detector adds to the truth.
+
+Off by default (every level 0: the paper's task). The random numbers are drawn once per step
+from the step's generator (:meth:`ObservationNoise.draw`) and applied inside the pure step
+(:meth:`ObservationNoise.apply`), so a seed fixes them and the step stays one compiled graph.
+The reward, termination and the privileged teacher's observation use the true state.
+
+* State observation: Gaussian noise on the position (m), a small random rotation of the attitude
+  (rad, per axis) and Gaussian noise on the velocity (m/s), drawn afresh each step
+  (``TaskState.obs_noise``).
+* Feature observation: Gaussian pixel noise (px, converted to the normalised coordinates by the
+  image size), per-feature dropout (the lost feature reads ``dropout_value`` in both
+  coordinates) and outliers (a reading uniform over the image), applied to each new frame as it
+  enters the frame history, so the history holds what the camera measured.
+
+The first observation of an episode (before its first step) is noise-free.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import torch
+from torch import Tensor
+
+from quadtorch.errors import ConfigError
+from quadtorch.utils.rotations import exp_so3
+
+STATE_KEYS = ("position", "attitude", "velocity")
+FEATURE_KEYS = ("pixel", "dropout", "outlier")
+STATE_NOISE_DIM = 9          # p (3), rotation vector (3), v (3)
+
+
+@dataclass(frozen=True)
+class ObservationNoise:
+    position: float = 0.0        # m, std per axis
+    attitude: float = 0.0        # rad, std per axis of the rotation applied to R
+    velocity: float = 0.0        # m/s, std per axis
+    pixel: float = 0.0           # px, std per image coordinate
+    dropout: float = 0.0         # probability per feature and frame
+    dropout_value: float = 0.0   # normalised coordinates of a lost feature
+    outlier: float = 0.0         # probability per feature and frame
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any] | None, prefix: str = "task.noise") -> "ObservationNoise":
+        if cfg is None:                       # configs stored before the noise models existed
+            return cls()
+        known = set(cls.__dataclass_fields__)
+        for key in cfg:
+            if key not in known:
+                raise ConfigError(f"{prefix}.{key}", f"unknown noise setting; known: {sorted(known)}")
+        values = {}
+        for key in known:
+            v = cfg.get(key, 0.0)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+                raise ConfigError(f"{prefix}.{key}", f"must be a finite number, got {v!r}")
+            values[key] = float(v)
+            if key != "dropout_value" and values[key] < 0:
+                raise ConfigError(f"{prefix}.{key}", f"must be >= 0, got {v!r}")
+        for key in ("dropout", "outlier"):
+            if values[key] > 1:
+                raise ConfigError(f"{prefix}.{key}", f"is a probability, must lie in [0, 1], got {values[key]}")
+        return cls(**values)
+
+    def active(self, obs_mode: str) -> bool:
+        """Whether any noise applies to this observation mode."""
+        keys = STATE_KEYS if obs_mode == "state" else FEATURE_KEYS
+        return any(getattr(self, k) > 0 for k in keys)
+
+    def state_dim(self, obs_mode: str) -> int:
+        """Width of ``TaskState.obs_noise``."""
+        return STATE_NOISE_DIM if obs_mode == "state" and self.active("state") else 0
+
+    def draw(self, obs_mode: str, n: int, n_points: int, generator: torch.Generator, device, dtype
+             ) -> tuple[Tensor, Tensor] | None:
+        """The step's random numbers ``(normal, uniform)``, or ``None`` when no noise applies."""
+        if not self.active(obs_mode):
+            return None
+        t = dict(generator=generator, device=device, dtype=dtype)
+        if obs_mode == "state":
+            return torch.randn(n, STATE_NOISE_DIM, **t), torch.zeros(n, 0, device=device, dtype=dtype)
+        return torch.randn(n, n_points, 2, **t), torch.rand(n, n_points, 4, **t)
+
+    def state_noise(self, normal: Tensor) -> Tensor:
+        """``[N, 9]`` noise of the state observation from standard normal numbers."""
+        std = normal.new_tensor([self.position] * 3 + [self.attitude] * 3 + [self.velocity] * 3)
+        return normal * std
+
+    def noisy_frame(self, frame: Tensor, normal: Tensor, uniform: Tensor, image_size: tuple[int, int]) -> Tensor:
+        """A measured frame ``[N, M, 2]`` (normalised coordinates) from the true one."""
+        if self.pixel > 0:
+            scale = frame.new_tensor([2.0 / image_size[0], 2.0 / image_size[1]]) * self.pixel
+            frame = frame + normal * scale
+        if self.outlier > 0:
+            wild = 2.0 * uniform[..., 2:4] - 1.0
+            frame = torch.where((uniform[..., 1] < self.outlier).unsqueeze(-1), wild, frame)
+        if self.dropout > 0:
+            lost = (uniform[..., 0] < self.dropout).unsqueeze(-1)
+            frame = torch.where(lost, torch.full_like(frame, self.dropout_value), frame)
+        return frame
+
+    @staticmethod
+    def apply_state(p: Tensor, R: Tensor, v: Tensor, noise: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The measured ``(p, R, v)`` from the true ones and ``TaskState.obs_noise``."""
+        if noise.shape[-1] == 0:
+            return p, R, v
+        return p + noise[:, 0:3], torch.matmul(R, exp_so3(noise[:, 3:6])), v + noise[:, 6:9]
