@@ -7,6 +7,10 @@ Further ``key=value`` arguments override the stored config, e.g. ``eval.num_envs
 ``eval.init=throw`` (the recovery stress test: 10 s from throws, success, crashes and the time
 until the vehicle is stable), ``task.randomize=false`` or ``device=cuda``.
 
+``sweep=true`` instead flies the robustness sweep (:mod:`quadtorch.evaluation.robustness`: each
+perturbation of ``eval.sweep.levels`` alone, level by level) and writes ``robustness.json``,
+``robustness.md`` and ``robustness.png`` to ``out``.
+
 ``python -m quadtorch.evaluate policy=PATH/policy.pt [key=value ...]`` flies an exported controller
 from its input contract alone (:mod:`quadtorch.evaluation.contract`), on initial states drawn
 with ``eval.seed`` (default: a seed the evaluation set does not use) from ``eval.init``, with the
@@ -28,6 +32,7 @@ from quadtorch.errors import ConfigError
 from quadtorch.evaluation import Evaluator
 from quadtorch.evaluation.video import trajectory_video
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
+from quadtorch.evaluation.robustness import with_noise_defaults
 from quadtorch.utils.checkpoint import load_checkpoint
 
 
@@ -37,6 +42,7 @@ def load_policy(checkpoint: str | Path, overrides: list[str] | None = None):
 
     ckpt = load_checkpoint(checkpoint, "checkpoint")
     cfg = OmegaConf.create(ckpt["config"])
+    cfg = with_noise_defaults(cfg)             # runs stored before the noise models: no noise, as they flew
     if overrides:
         OmegaConf.set_struct(cfg, True)
         try:
@@ -82,10 +88,31 @@ def evaluate_exported(path: str | Path, overrides: list[str]) -> dict:
     return report
 
 
+_OWN_ARGS = ("checkpoint", "out", "policy", "sweep")
+
+
+def _sweep(cfg, act, out: Path) -> dict:
+    from quadtorch.evaluation.robustness import robustness_sweep, sweep_figure, sweep_table
+
+    try:
+        rows = robustness_sweep(cfg, act, progress=print)
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
+    seconds = float(cfg.eval.sweep.seconds)
+    table = sweep_table(rows, seconds)
+    (out / "robustness.json").write_text(json.dumps(rows, indent=2))
+    (out / "robustness.md").write_text(table + "\n")
+    save_figure(sweep_figure(rows, f"{cfg.algo.name}, {cfg.obs.type}: one perturbation at a time", seconds),
+                str(out / "robustness.png"))
+    print(table)
+    print(f"sweep: {out}")
+    return {"sweep": rows}
+
+
 def main(argv: list[str] | None = None) -> dict:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = dict(a.split("=", 1) for a in argv if a.split("=", 1)[0] in ("checkpoint", "out", "policy"))
-    overrides = [a for a in argv if a.split("=", 1)[0] not in ("checkpoint", "out", "policy")]
+    args = dict(a.split("=", 1) for a in argv if a.split("=", 1)[0] in _OWN_ARGS)
+    overrides = [a for a in argv if a.split("=", 1)[0] not in _OWN_ARGS]
     for a in overrides:
         if "=" not in a:
             raise SystemExit(f"error: arguments are key=value, got {a!r}")
@@ -105,6 +132,11 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"error: {e}") from None
     out = Path(args.get("out", Path(args["checkpoint"]).parent / "evaluation"))
     out.mkdir(parents=True, exist_ok=True)
+    sweep = args.get("sweep", "false").lower()
+    if sweep not in ("true", "false"):
+        raise SystemExit(f"error: sweep: must be true or false, got {args['sweep']!r}")
+    if sweep == "true":
+        return _sweep(cfg, act, out)
     evaluator = Evaluator(cfg.eval, partial(make_task, cfg))
     report = {}
     for seconds in (float(cfg.eval.seconds), float(cfg.eval.long_seconds)):

@@ -20,3 +20,17 @@ success:               # success: no crash and, at the end of the episode, all o
                        #   memoryless policy a steady height offset of up to ~0.25 m
   velocity_tol: 0.2    #   |v| below this (m/s)
   tilt_tol_deg: 15.0   #   angle between body z and world z below this (degrees)
+sweep:                 # python -m quadtorch.evaluate checkpoint=PATH sweep=true: one perturbation at a time
+  seconds: 10.0        # episodes for success and crashes (the return is the eval.seconds one)
+  only: null           # a list of perturbations to sweep (null: all of them), e.g. [pixel, delay]
+  levels:              # the first level of each is the nominal task; a policy is swept over the keys
+                       # of its own observation (state: position, attitude, velocity; features: pixel,
+                       # dropout, outlier) and over delay and thrust
+    position: [0.0, 0.01, 0.02, 0.05, 0.1]     # m, std of the position noise
+    attitude: [0.0, 0.01, 0.02, 0.05, 0.1]     # rad, std of the attitude noise per axis
+    velocity: [0.0, 0.05, 0.1, 0.2, 0.4]       # m/s, std of the velocity noise
+    pixel: [0.0, 1.0, 2.0, 4.0, 8.0]           # px, std of the feature noise
+    dropout: [0.0, 0.02, 0.05, 0.1, 0.2]       # probability per feature and frame
+    outlier: [0.0, 0.01, 0.02, 0.05, 0.1]      # probability per feature and frame
+    delay: [0.0, 0.01, 0.02, 0.03, 0.04]       # s added to the command delay of training
+    thrust: [0.05, 0.1, 0.15, 0.2, 0.3]        # half-width of the thrust-scale range (training: 0.05)

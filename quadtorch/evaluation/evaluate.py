@@ -72,6 +72,9 @@ def settle_times(position_error: Tensor, speed: Tensor, crashed: Tensor, positio
                        torch.full_like(position_error[0], float("inf")))
 
 
+_NOISE_SEED = 1000     # offset of the evaluation's noise stream from eval.seed
+
+
 class Evaluator:
     """Flies a policy on a fixed evaluation set and reports return, success, crashes, errors.
 
@@ -139,6 +142,7 @@ class Evaluator:
         seconds = float(self.cfg["seconds"] if seconds is None else seconds)
         task = self.task(seconds)
         task.reset(state=self.initial_states(str(self.cfg["init"] if init is None else init)))
+        task.seed(int(self.cfg["seed"]) + _NOISE_SEED)    # observation noise (if any): the same draw every run
         n, T = task.num_envs, task.episode_steps
         obs = task.observe(task.state)
         alive = torch.ones(n, dtype=torch.bool, device=task.device)

@@ -1,0 +1,73 @@
+"""Robustness sweep: the perturbations map to the right settings, the sweep runs end to end."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from quadtorch.config import load_config, make_task
+from quadtorch.errors import ConfigError
+from quadtorch.evaluation.robustness import (perturbation_overrides, robustness_sweep, sweep_kinds,
+                                             with_noise_defaults)
+from quadtorch.training import Run
+
+TINY = ["compile=false", "progress=false", "eval.video=false", "eval.num_envs=8", "task.sim_dt=0.005",
+        "eval.seconds=0.4", "eval.sweep.seconds=0.6"]
+
+
+def test_perturbations_map_to_their_settings():
+    cfg = load_config(["obs=features"])
+    assert perturbation_overrides(cfg, "pixel", 2.0) == {"task.noise.pixel": 2.0}
+    assert perturbation_overrides(cfg, "delay", 0.01) == {"task.delay": pytest.approx(0.06)}
+    assert perturbation_overrides(cfg, "thrust", 0.2)["task.randomization.thrust_scale"] == [0.8, 1.2]
+    with pytest.raises(ConfigError, match="eval.sweep.levels"):
+        perturbation_overrides(cfg, "gravity", 1.0)
+
+
+def test_each_policy_is_swept_over_its_own_observation():
+    assert sweep_kinds(load_config([])) == ["position", "attitude", "velocity", "delay", "thrust"]
+    assert sweep_kinds(load_config(["obs=features"])) == ["pixel", "dropout", "outlier", "delay", "thrust"]
+    assert sweep_kinds(load_config(["eval.sweep.only=[delay]"])) == ["delay"]
+    with pytest.raises(ConfigError, match="eval.sweep.only"):
+        sweep_kinds(load_config(["eval.sweep.only=[wind]"]))
+    with pytest.raises(ConfigError, match="eval.sweep.levels.pixel"):
+        sweep_kinds(load_config(["eval.sweep.levels.pixel=[-1.0]"]))
+
+
+def test_configs_of_earlier_versions_get_the_noise_free_defaults():
+    cfg = OmegaConf.to_container(load_config([]), resolve=True)
+    del cfg["task"]["noise"], cfg["eval"]["sweep"]
+    old = with_noise_defaults(OmegaConf.create(cfg))
+    assert all(v == 0.0 for v in old.task.noise.values()) and "levels" in old.eval.sweep
+
+
+def test_sweep_levels_change_the_flight():
+    cfg = load_config(TINY + ["eval.sweep.only=[velocity,thrust]", "eval.sweep.levels.velocity=[0.0,1.0]",
+                              "eval.sweep.levels.thrust=[0.05,0.3]"])
+    task = make_task(cfg, num_envs=8)
+    gain = torch.zeros(task.obs_dim, 4)
+    gain[12:15, 1:] = 0.5 * torch.eye(3)       # rates from the observed velocity: noise must show
+    rows = robustness_sweep(cfg, lambda obs: task.u_hover + obs @ gain, )
+    assert [(r["perturbation"], r["level"]) for r in rows] == [("velocity", 0.0), ("velocity", 1.0),
+                                                                 ("thrust", 0.05), ("thrust", 0.3)]
+    assert rows[0]["return"] != rows[1]["return"] and rows[2]["return"] != rows[3]["return"]
+    again = robustness_sweep(cfg, lambda obs: task.u_hover + obs @ gain, )
+    assert again == rows                        # the noise of the evaluation is seeded
+
+
+def test_evaluate_cli_writes_the_sweep(tmp_path):
+    from quadtorch import evaluate
+
+    Run(load_config(TINY + ["num_envs=8", "iterations=1", "eval.every=1", "policy.hidden=[16]", "export=false",
+                            "threads=2"]), tmp_path).train()
+    report = evaluate.main([f"checkpoint={tmp_path / 'checkpoint.pt'}", "sweep=true", f"out={tmp_path / 'sw'}",
+                            "eval.sweep.only=[position,delay]", "eval.sweep.levels.position=[0.0,0.05]",
+                            "eval.sweep.levels.delay=[0.0,0.02]"])
+    rows = json.loads((tmp_path / "sw" / "robustness.json").read_text())
+    assert rows == report["sweep"] and len(rows) == 4
+    assert (tmp_path / "sw" / "robustness.png").stat().st_size > 0
+    assert "| delay (s added) | 0.02 |" in (tmp_path / "sw" / "robustness.md").read_text()
+    with pytest.raises(SystemExit):
+        evaluate.main([f"checkpoint={tmp_path / 'checkpoint.pt'}", "sweep=maybe"])
