@@ -49,11 +49,11 @@ def test_sweep_levels_change_the_flight():
     task = make_task(cfg, num_envs=8)
     gain = torch.zeros(task.obs_dim, 4)
     gain[12:15, 1:] = 0.5 * torch.eye(3)       # rates from the observed velocity: noise must show
-    rows = robustness_sweep(cfg, lambda obs: task.u_hover + obs @ gain, )
+    rows = robustness_sweep(cfg, lambda obs: task.u_hover + obs @ gain)
     assert [(r["perturbation"], r["level"]) for r in rows] == [("velocity", 0.0), ("velocity", 1.0),
                                                                  ("thrust", 0.05), ("thrust", 0.3)]
     assert rows[0]["return"] != rows[1]["return"] and rows[2]["return"] != rows[3]["return"]
-    again = robustness_sweep(cfg, lambda obs: task.u_hover + obs @ gain, )
+    again = robustness_sweep(cfg, lambda obs: task.u_hover + obs @ gain)
     assert again == rows                        # the noise of the evaluation is seeded
 
 
