@@ -10,6 +10,8 @@ defaults:
   # obs-specific settings of the algorithm (network width, learning rate, ...)
   - algo_obs: ${algo}_${obs}
   - eval: default
+  # none (default): the paper's task | robust: observation noise and a wider thrust range (conf/realism/)
+  - realism: none
   # laptop (default): minutes on a CPU | paper: the paper's settings, for a GPU (conf/scale/)
   - scale: laptop
 

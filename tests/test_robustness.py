@@ -71,3 +71,13 @@ def test_evaluate_cli_writes_the_sweep(tmp_path):
     assert "| delay (s added) | 0.02 |" in (tmp_path / "sw" / "robustness.md").read_text()
     with pytest.raises(SystemExit):
         evaluate.main([f"checkpoint={tmp_path / 'checkpoint.pt'}", "sweep=maybe"])
+
+
+def test_the_sweep_starts_from_the_papers_task_for_a_robust_policy():
+    from quadtorch.evaluation.robustness import nominal
+
+    robust = load_config(["realism=robust"])
+    assert robust.task.noise.position > 0 and robust.task.randomization.thrust_scale[0] < 0.95
+    base = nominal(robust)
+    plain = load_config([])
+    assert base.task.noise == plain.task.noise and base.task.randomization == plain.task.randomization

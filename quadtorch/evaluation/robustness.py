@@ -1,4 +1,5 @@
-"""Robustness sweep: a policy flown with one perturbation at a time, level by level.
+"""Robustness sweep: a policy flown with one perturbation at a time, level by level, from the
+paper's task (no observation noise, the nominal randomisation), whatever it was trained with.
 
 ``python -m quadtorch.evaluate checkpoint=PATH sweep=true`` runs it (the levels are
 ``eval.sweep.levels`` of ``conf/eval/default.yaml``). Every level flies the same fixed evaluation
@@ -76,11 +77,25 @@ def with_noise_defaults(cfg: DictConfig) -> DictConfig:
     return cfg
 
 
+def nominal(cfg: DictConfig) -> DictConfig:
+    """``cfg`` on the paper's task, where the sweep starts for every policy (trained with the realism
+    models or not): no observation noise, the randomisation of ``conf/task/hover.yaml``."""
+    from quadtorch.config import config_dir
+
+    cfg = cfg.copy()
+    OmegaConf.set_struct(cfg, False)
+    for key in cfg.task.noise:
+        if key != "dropout_value":
+            cfg.task.noise[key] = 0.0
+    cfg.task.randomization = OmegaConf.load(config_dir() / "task" / "hover.yaml").randomization
+    return cfg
+
+
 def robustness_sweep(cfg: DictConfig, policy: Callable, progress: Callable[[str], None] | None = None
                      ) -> list[dict[str, Any]]:
     """One row per (perturbation, level): ``return`` (``eval.seconds``), ``success_rate``,
     ``crash_rate`` and ``final_position_error`` (``eval.sweep.seconds``)."""
-    cfg = with_noise_defaults(cfg)
+    cfg = nominal(with_noise_defaults(cfg))
     seconds = float(cfg.eval.sweep.seconds)
     rows = []
     for kind in sweep_kinds(cfg):
