@@ -22,25 +22,28 @@ def test_perturbations_map_to_their_settings():
     assert perturbation_overrides(cfg, "pixel", 2.0) == {"task.noise.pixel": 2.0}
     assert perturbation_overrides(cfg, "delay", 0.01) == {"task.delay": pytest.approx(0.06)}
     assert perturbation_overrides(cfg, "thrust", 0.2)["task.randomization.thrust_scale"] == [0.8, 1.2]
+    assert perturbation_overrides(cfg, "wind", 0.1) == {"task.wind.force_std": 0.1}
     with pytest.raises(ConfigError, match="eval.sweep.levels"):
         perturbation_overrides(cfg, "gravity", 1.0)
 
 
 def test_each_policy_is_swept_over_its_own_observation():
-    assert sweep_kinds(load_config([])) == ["position", "attitude", "velocity", "delay", "thrust"]
-    assert sweep_kinds(load_config(["obs=features"])) == ["pixel", "dropout", "outlier", "delay", "thrust"]
+    common = ["delay", "thrust", "wind", "gusts"]
+    assert sweep_kinds(load_config([])) == ["position", "attitude", "velocity", *common]
+    assert sweep_kinds(load_config(["obs=features"])) == ["pixel", "dropout", "outlier", *common]
     assert sweep_kinds(load_config(["eval.sweep.only=[delay]"])) == ["delay"]
     with pytest.raises(ConfigError, match="eval.sweep.only"):
-        sweep_kinds(load_config(["eval.sweep.only=[wind]"]))
+        sweep_kinds(load_config(["eval.sweep.only=[hail]"]))
     with pytest.raises(ConfigError, match="eval.sweep.levels.pixel"):
         sweep_kinds(load_config(["eval.sweep.levels.pixel=[-1.0]"]))
 
 
 def test_configs_of_earlier_versions_get_the_noise_free_defaults():
     cfg = OmegaConf.to_container(load_config([]), resolve=True)
-    del cfg["task"]["noise"], cfg["eval"]["sweep"]
+    del cfg["task"]["noise"], cfg["task"]["wind"], cfg["eval"]["sweep"]
     old = with_noise_defaults(OmegaConf.create(cfg))
     assert all(v == 0.0 for v in old.task.noise.values()) and "levels" in old.eval.sweep
+    assert old.task.wind.force_std == 0.0
 
 
 def test_sweep_levels_change_the_flight():
@@ -76,7 +79,7 @@ def test_evaluate_cli_writes_the_sweep(tmp_path):
 def test_the_sweep_starts_from_the_papers_task_for_a_robust_policy():
     from quadtorch.evaluation.robustness import nominal
 
-    robust = load_config(["realism=robust"])
+    robust = load_config(["realism=robust", "task.wind.force_std=0.1"])
     assert robust.task.noise.position > 0 and robust.task.randomization.thrust_scale[0] < 0.95
     base = nominal(robust)
     plain = load_config([])

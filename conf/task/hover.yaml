@@ -16,6 +16,10 @@ noise:                   # observation noise, drawn each step from the step's ge
   dropout: 0.0           # probability per feature and frame that the detector loses it ...
   dropout_value: -1.0    # ... and reports these normalised coordinates instead
   outlier: 0.0           # probability per feature and frame of a wild reading, uniform in the image
+wind:                    # external force on the vehicle (0: none, the paper's task)
+  force_std: 0.0         # N, std per world axis of the episode's constant force
+  gust_std: 0.0          # N, stationary std per axis of the gusts (Ornstein-Uhlenbeck)
+  gust_time: 1.0         # s, correlation time of the gusts
 box_low: [-5.0, -5.0, 0.0]
 box_high: [5.0, 5.0, 3.0]
 goal: [0.0, 0.0, 1.0]

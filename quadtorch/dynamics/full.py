@@ -49,8 +49,9 @@ def rotor_wrench(motor: Tensor, thrust_scale: Tensor, P: QuadrotorParams) -> Ten
 
 
 def full_substep(state: QuadState, command: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
-                 P: QuadrotorParams, dt: float) -> QuadState:
-    """Advance the full model by one integration step ``dt`` under ``command = [c, wx, wy, wz]``."""
+                 P: QuadrotorParams, dt: float, external: Tensor | None = None) -> QuadState:
+    """Advance the full model by one integration step ``dt`` under ``command = [c, wx, wy, wz]``;
+    ``external`` ``[N, 3]``: an extra world-frame acceleration (wind), ``None`` for none."""
     p, R, v, omega, w, _ = state
     c_cmd = command[..., :1]
     omega_cmd = command[..., 1:]
@@ -71,6 +72,8 @@ def full_substep(state: QuadState, command: Tensor, thrust_scale: Tensor, drag_s
     f_body = f_drag + torch.cat((torch.zeros_like(f_T), torch.zeros_like(f_T), f_T), dim=-1)
     acc = matvec(R, f_body) / P.mass
     acc = torch.cat((acc[..., :2], acc[..., 2:] - P.gravity), dim=-1)
+    if external is not None:
+        acc = acc + external
     J = P.inertia
     omega_dot = P.inertia_inv * (tau - cross(omega, J * omega) + tau_rotor)
     p_next = p + dt * v
@@ -95,8 +98,8 @@ def reorthonormalize(R: Tensor) -> Tensor:
 
 
 def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_scale: Tensor,
-                  drag_scale: Tensor, P: QuadrotorParams, dt: float) -> QuadState:
+                  drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None = None) -> QuadState:
     """``n_substeps`` full-model steps under one constant command (attitude re-orthonormalised at the end)."""
     for _ in range(n_substeps):
-        state = full_substep(state, command, thrust_scale, drag_scale, P, dt)
+        state = full_substep(state, command, thrust_scale, drag_scale, P, dt, external)
     return state._replace(R=reorthonormalize(state.R))

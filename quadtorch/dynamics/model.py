@@ -42,20 +42,23 @@ class QuadrotorDynamics:
         self.lags = tuple(LagCoefficients.from_params(params, h) for h in schedule.durations)
 
     def step(self, state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
-             grad: GradMode | None = None) -> QuadState:
+             grad: GradMode | None = None, external: Tensor | None = None) -> QuadState:
         """``commands``: ``[N, K, 4]``, the delayed command of each sub-interval of the schedule;
-        ``grad``: the gradient mode of this step (``None``: the default given at construction)."""
+        ``grad``: the gradient mode of this step (``None``: the default given at construction);
+        ``external``: an extra world-frame acceleration ``[N, 3]`` (wind; no gradient reaches it)."""
         P, sched = self.params, self.schedule
         grad = self.grad if grad is None else grad
         if grad in SURROGATE_MODES:
             lags = self.lags if grad == "lagged" else None
-            return surrogate_step(state, commands, thrust_scale, drag_scale, P, sched.substeps, sched.sim_dt, lags)
+            return surrogate_step(state, commands, thrust_scale, drag_scale, P, sched.substeps, sched.sim_dt, lags,
+                                  external)
         if grad == "none":
             with torch.no_grad():
-                return self._full(state.detach(), commands.detach(), thrust_scale, drag_scale)
-        return self._full(state, commands, thrust_scale, drag_scale)
+                return self._full(state.detach(), commands.detach(), thrust_scale, drag_scale, external)
+        return self._full(state, commands, thrust_scale, drag_scale, external)
 
-    def _full(self, state, commands, thrust_scale, drag_scale) -> QuadState:
+    def _full(self, state, commands, thrust_scale, drag_scale, external=None) -> QuadState:
         for k, n in enumerate(self.schedule.substeps):
-            state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, self.params, self.schedule.sim_dt)
+            state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, self.params, self.schedule.sim_dt,
+                                  external)
         return state

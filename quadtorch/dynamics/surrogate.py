@@ -31,6 +31,9 @@ from quadtorch.dynamics.simple import simple_step_vjp
 class SurrogateStep(torch.autograd.Function):
     """``(p, R, v, omega, commands, motor, acc, thrust_scale, drag_scale) -> next state``.
 
+    ``external`` (an extra world-frame acceleration, wind) acts in the forward pass only: the
+    backward stays the cheap model's, which knows no disturbance.
+
     ``commands`` is ``[N, K, 4]``, one command per sub-interval; ``substeps[k]`` integration
     steps of length ``sim_dt`` run under ``commands[:, k]``. Gradients reach ``p, R, v`` and
     ``commands`` (and, with ``lags``, ``omega`` and ``motor``); the acceleration carries none.
@@ -39,7 +42,8 @@ class SurrogateStep(torch.autograd.Function):
     @staticmethod
     def forward(ctx, p: Tensor, R: Tensor, v: Tensor, omega: Tensor, commands: Tensor, motor: Tensor,
                 acc: Tensor, thrust_scale: Tensor, drag_scale: Tensor, params: QuadrotorParams,
-                substeps: tuple[int, ...], sim_dt: float, lags: tuple[LagCoefficients, ...] | None = None):
+                substeps: tuple[int, ...], sim_dt: float, lags: tuple[LagCoefficients, ...] | None = None,
+                external: Tensor | None = None):
         state = QuadState(p, R, v, omega, motor, acc)
         saved = []
         for k, n in enumerate(substeps):
@@ -47,7 +51,7 @@ class SurrogateStep(torch.autograd.Function):
             if lags is not None:
                 saved.append(state.omega)
                 saved.append(state.motor)
-            state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, params, sim_dt)
+            state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, params, sim_dt, external)
         if lags is not None:
             saved.append(state.motor)
         ctx.save_for_backward(commands, thrust_scale, *saved)
@@ -85,13 +89,13 @@ class SurrogateStep(torch.autograd.Function):
             g_omega_in = g_omega
             g_motor_in = thrust_and_alpha_vjp(saved[2], s, P, g_c, g_alpha)
         return (g_p, g_R, g_v, g_omega_in, torch.stack(grads, dim=1), g_motor_in,
-                None, None, None, None, None, None, None)
+                None, None, None, None, None, None, None, None)
 
 
 def surrogate_step(state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
                    params: QuadrotorParams, substeps: tuple[int, ...], sim_dt: float,
-                   lags: tuple[LagCoefficients, ...] | None = None) -> QuadState:
+                   lags: tuple[LagCoefficients, ...] | None = None, external: Tensor | None = None) -> QuadState:
     """Functional wrapper of :class:`SurrogateStep` on a :class:`QuadState`."""
     out = SurrogateStep.apply(state.p, state.R, state.v, state.omega, commands, state.motor, state.acc,
-                              thrust_scale, drag_scale, params, tuple(substeps), float(sim_dt), lags)
+                              thrust_scale, drag_scale, params, tuple(substeps), float(sim_dt), lags, external)
     return QuadState(*out)

@@ -8,8 +8,9 @@ once for ``eval.seconds`` (the return) and once for ``eval.sweep.seconds`` (succ
 
 Perturbations: the observation noise of ``task.noise`` (the keys of the policy's observation:
 position, attitude, velocity for state policies; pixel, dropout, outlier for feature policies),
-``delay`` (seconds added to the command delay the policy was trained with) and ``thrust`` (the
-half-width of the per-episode thrust-scale range, centred on 1).
+``delay`` (seconds added to the command delay the policy was trained with), ``thrust`` (the
+half-width of the per-episode thrust-scale range, centred on 1), ``wind`` (the standard deviation
+of the episode's constant force, N) and ``gusts`` (that of the gusts, N; ``task.wind``).
 """
 from __future__ import annotations
 
@@ -27,9 +28,9 @@ from quadtorch.errors import ConfigError  # noqa: E402
 from quadtorch.evaluation.evaluate import Evaluator  # noqa: E402
 from quadtorch.tasks.noise import FEATURE_KEYS, STATE_KEYS  # noqa: E402
 
-PERTURBATIONS = STATE_KEYS + FEATURE_KEYS + ("delay", "thrust")
+PERTURBATIONS = STATE_KEYS + FEATURE_KEYS + ("delay", "thrust", "wind", "gusts")
 UNITS = {"position": "m", "attitude": "rad", "velocity": "m/s", "pixel": "px", "dropout": "probability",
-         "outlier": "probability", "delay": "s added", "thrust": "± thrust scale"}
+         "outlier": "probability", "delay": "s added", "thrust": "± thrust scale", "wind": "N", "gusts": "N"}
 
 
 def perturbation_overrides(cfg: DictConfig, kind: str, level: float) -> dict[str, Any]:
@@ -39,6 +40,10 @@ def perturbation_overrides(cfg: DictConfig, kind: str, level: float) -> dict[str
     if kind == "delay":
         nominal = cfg.task.delay if cfg.task.get("delay") is not None else cfg.obs.delay   # older configs: null
         return {"task.delay": float(nominal) + float(level)}
+    if kind == "wind":
+        return {"task.wind.force_std": float(level)}
+    if kind == "gusts":
+        return {"task.wind.gust_std": float(level)}
     if kind == "thrust":
         return {"task.randomize": True, "task.randomization.thrust_scale": [1.0 - float(level), 1.0 + float(level)]}
     raise ConfigError("eval.sweep.levels", f"unknown perturbation {kind!r}; known: {list(PERTURBATIONS)}")
@@ -62,16 +67,18 @@ def sweep_kinds(cfg: DictConfig) -> list[str]:
 
 
 def with_noise_defaults(cfg: DictConfig) -> DictConfig:
-    """``cfg`` with the keys that configs stored by earlier versions lack: a ``task.noise`` block
-    with every level 0 (they flew without noise) and the ``eval.sweep`` of today's
+    """``cfg`` with the keys that configs stored by earlier versions lack: ``task.noise`` and
+    ``task.wind`` blocks with every level 0 (they flew without either) and the ``eval.sweep`` of today's
     ``conf/eval/default.yaml`` (the sweep is not a property of the run)."""
-    if "noise" in cfg.task and "sweep" in cfg.eval:
+    if "noise" in cfg.task and "wind" in cfg.task and "sweep" in cfg.eval:
         return cfg
     from quadtorch.config import config_dir
 
     cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     if "noise" not in cfg.task:
         cfg.task.noise = {k: 0.0 for k in STATE_KEYS + FEATURE_KEYS}
+    if "wind" not in cfg.task:
+        cfg.task.wind = {"force_std": 0.0, "gust_std": 0.0, "gust_time": 1.0}
     if "sweep" not in cfg.eval:
         cfg.eval.sweep = OmegaConf.load(config_dir() / "eval" / "default.yaml").sweep
     return cfg
@@ -79,7 +86,7 @@ def with_noise_defaults(cfg: DictConfig) -> DictConfig:
 
 def nominal(cfg: DictConfig) -> DictConfig:
     """``cfg`` on the paper's task, where the sweep starts for every policy (trained with the realism
-    models or not): no observation noise, the randomisation of ``conf/task/hover.yaml``."""
+    models or not): no observation noise, no wind, the randomisation of ``conf/task/hover.yaml``."""
     from quadtorch.config import config_dir
 
     cfg = cfg.copy()
@@ -87,6 +94,7 @@ def nominal(cfg: DictConfig) -> DictConfig:
     for key in cfg.task.noise:
         if key != "dropout_value":
             cfg.task.noise[key] = 0.0
+    cfg.task.wind.force_std = cfg.task.wind.gust_std = 0.0
     cfg.task.randomization = OmegaConf.load(config_dir() / "task" / "hover.yaml").randomization
     return cfg
 

@@ -22,6 +22,7 @@ from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.sensors import DoubleSphereCamera
 from quadtorch.tasks.noise import ObservationNoise
 from quadtorch.tasks.registry import register_task
+from quadtorch.tasks.wind import Wind
 from quadtorch.tasks.reward import HoverReward
 from quadtorch.utils.rotations import euler_zyx_to_matrix
 
@@ -48,6 +49,7 @@ class TaskState(NamedTuple):
     # default lets checkpoints written before this field existed unpickle (restore_state fills it)
     ref: Tensor | None = None
     obs_noise: Tensor | None = None   # [N, 9] this step's state-observation noise (0 wide when off), see tasks/noise.py
+    wind: Tensor | None = None        # [N, 6] the episode's constant force and the gusts, N (0 wide when off), tasks/wind.py
 
 
 class StepOutput(NamedTuple):
@@ -298,6 +300,7 @@ class HoverTask:
         if not self.difference_gain > 0:
             raise ConfigError("task.feature_difference_gain", f"must be positive, got {self.difference_gain}")
         self.noise = ObservationNoise.from_config(task_cfg.get("noise"))
+        self.wind = Wind.from_config(task_cfg.get("wind"))
         self._obs_noise_dim = self.noise.state_dim(obs)
         self._obs_affine = self.observation_affine()
         mix = self.observation_mix()
@@ -344,6 +347,8 @@ class HoverTask:
         width = _N_UNIFORM + (1 if init == "mix" else 0) + self.reference_noise_dim
         u = torch.rand(n, width, generator=g_, device=self.device, dtype=self.dtype)
         g = torch.randn(n, _N_NORMAL, generator=g_, device=self.device, dtype=self.dtype)
+        if self.wind.active:                  # drawn after the rest: the initial states stay those without wind
+            g = torch.cat((g, torch.randn(n, self.wind.dim, generator=g_, device=self.device, dtype=self.dtype)), -1)
         return u, g
 
     def _reset_from_noise(self, uniform: Tensor, normal: Tensor, dist: "InitDistribution | InitMixture") -> TaskState:
@@ -369,7 +374,8 @@ class HoverTask:
         else:
             thrust_scale = torch.ones(n, 1, **t)
             drag_scale = torch.ones(n, 3, **t)
-        return self._initial_state(p, R, v, omega, thrust_scale, drag_scale, ref)
+        return self._initial_state(p, R, v, omega, thrust_scale, drag_scale, ref,
+                                   self.wind.initial(normal[:, _N_NORMAL:]) if self.wind.active else None)
 
     # the start of an episode, where a task's target shapes it (hover: the box, at rest)
     reference_noise_dim = 0      # uniform numbers per reset that draw_reference takes (the last columns)
@@ -387,7 +393,8 @@ class HoverTask:
         """Initial velocity from the distribution's noise; hover: the noise."""
         return v_noise
 
-    def _initial_state(self, p, R, v, omega, thrust_scale, drag_scale, ref: Tensor | None = None) -> TaskState:
+    def _initial_state(self, p, R, v, omega, thrust_scale, drag_scale, ref: Tensor | None = None,
+                       wind: Tensor | None = None) -> TaskState:
         n = p.shape[0]
         t = dict(device=self.device, dtype=self.dtype)
         motor = torch.full((n, 4), self.params.hover_motor_speed, **t)
@@ -401,7 +408,8 @@ class HoverTask:
         if ref is None:
             ref = torch.zeros(n, 0, **t)
         return TaskState(quad, u_hist, features, torch.zeros(n, dtype=torch.long, device=self.device),
-                         thrust_scale, drag_scale, ref, torch.zeros(n, self._obs_noise_dim, **t))
+                         thrust_scale, drag_scale, ref, torch.zeros(n, self._obs_noise_dim, **t),
+                         torch.zeros(n, self.wind.dim, **t) if wind is None else wind)
 
     def initial_state(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         """Pure reset: ``n`` (default ``num_envs``) initial states of the ``init`` distribution
@@ -584,19 +592,21 @@ class HoverTask:
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
 
     def step_core(self, state: TaskState, action: Tensor, noise: tuple[Tensor, Tensor] | None,
-                  grad: str | None = None, obs_rand: tuple[Tensor, Tensor] | None = None
-                  ) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
+                  grad: str | None = None, obs_rand: tuple[Tensor, Tensor] | None = None,
+                  wind_rand: Tensor | None = None) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
         """Pure step: ``(state, action, reset noise or None) -> (state', obs', reward, terminated, truncated, quad')``.
 
         ``noise`` is the ``(uniform, normal)`` draw of :meth:`_draw_noise`: the environments that end
         restart from the initial states it maps to (in the same compiled graph as the step).
         ``grad``: the gradient mode of this step (``None``: the task's). ``obs_rand``: the
-        observation noise's draw (:meth:`ObservationNoise.draw`), ``None`` when it is off."""
+        observation noise's draw (:meth:`ObservationNoise.draw`), ``None`` when it is off;
+        ``wind_rand``: the gusts' normal numbers ``[N, 3]`` (``None``: no gusts)."""
         u = self.clip_action(action)
         u_prev = state.u_hist[:, 0]
         hist = torch.cat((u.unsqueeze(1), state.u_hist[:, :-1]), dim=1)          # hist[:, j] = u_{t-j}
         commands = torch.stack([hist[:, lag] for lag in self.schedule.lags], dim=1)
-        quad = self.dynamics.step(state.quad, commands, state.thrust_scale, state.drag_scale, grad)
+        quad = self.dynamics.step(state.quad, commands, state.thrust_scale, state.drag_scale, grad,
+                                  Wind.acceleration(state.wind, self.params.mass))
 
         finite = torch.isfinite(quad.p).all(-1) & torch.isfinite(quad.v).all(-1) & \
             torch.isfinite(quad.R).flatten(1).all(-1) & torch.isfinite(quad.omega).all(-1)
@@ -620,7 +630,7 @@ class HoverTask:
         else:
             features = state.features
         nxt = TaskState(quad, hist, features, t_next, state.thrust_scale, state.drag_scale, state.ref,
-                        state.obs_noise)
+                        state.obs_noise, self.wind.advance(state.wind, wind_rand, self.dt))
         if noise is not None:
             fresh = self._reset_from_noise(noise[0], noise[1], self.init_distributions[self.init])
             done = terminated | truncated
@@ -657,8 +667,8 @@ class HoverTask:
         ``grad`` is the gradient mode of this step (``None``: the task's own)."""
         n = state.t.shape[0]
         auto_reset = generator is not None if auto_reset is None else bool(auto_reset)
-        if generator is None and (auto_reset or self.noise.active(self.obs_mode)):
-            raise ValueError("generator: needed for " + ("auto-reset" if auto_reset else "the observation noise"))
+        if generator is None and (auto_reset or self.noise.active(self.obs_mode) or self.wind.gusting):
+            raise ValueError("generator: needed for " + ("auto-reset" if auto_reset else "the observation noise or gusts"))
         if action.shape != (n, 4):
             raise ValueError(f"action: expected shape [{n}, 4], got {list(action.shape)}")
         if action.dtype != self.dtype or action.device != self.device:
@@ -673,7 +683,9 @@ class HoverTask:
         noise = self._draw_noise(n, self.init, generator) if auto_reset else None
         obs_rand = None if generator is None else self.noise.draw(
             self.obs_mode, n, self.feature_points.shape[0], generator, self.device, self.dtype)
-        nxt, obs, reward, terminated, truncated, quad = self._step_fn(state, action, noise, grad, obs_rand)
+        wind_rand = None if generator is None or not self.wind.gusting else torch.randn(
+            n, 3, generator=generator, device=self.device, dtype=self.dtype)
+        nxt, obs, reward, terminated, truncated, quad = self._step_fn(state, action, noise, grad, obs_rand, wind_rand)
         return nxt, StepOutput(obs, reward, terminated, truncated, quad)
 
     def state_snapshot(self) -> TaskState:
@@ -686,8 +698,11 @@ class HoverTask:
         ref = self.state
         if state.ref is None:                 # a snapshot of before the task's ``ref`` field (hover: empty)
             state = state._replace(ref=ref.ref)
-        if state.obs_noise is None:           # ... or of before the observation noise
-            state = state._replace(obs_noise=torch.zeros_like(ref.obs_noise[:1]).expand(state.t.shape[0], -1).clone())
+        n = state.t.shape[0]
+        if state.obs_noise is None:           # ... or of before the observation noise, or the wind
+            state = state._replace(obs_noise=torch.zeros_like(ref.obs_noise[:1]).expand(n, -1).clone())
+        if state.wind is None:
+            state = state._replace(wind=torch.zeros_like(ref.wind[:1]).expand(n, -1).clone())
         return _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
 
     def restore_state(self, state: TaskState) -> None:
