@@ -82,3 +82,10 @@ def test_bad_wind_settings_name_the_key(change, key):
     with pytest.raises(ConfigError) as e:
         make_task(num_envs=2, task_overrides={"wind": change})
     assert e.value.key == key
+
+
+def test_the_tracking_task_flies_in_wind_too():
+    task = make_task(num_envs=4, task="track", task_overrides={"wind": {"force_std": 0.2, "gust_std": 0.1}})
+    s0 = task.initial_state(torch.Generator().manual_seed(1))
+    s1, out = task.transition(s0, task.u_hover.expand(4, 4).clone(), torch.Generator().manual_seed(2))
+    assert s1.wind.shape == (4, 6) and torch.isfinite(out.obs).all()

@@ -22,8 +22,8 @@ from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.sensors import DoubleSphereCamera
 from quadtorch.tasks.noise import ObservationNoise
 from quadtorch.tasks.registry import register_task
-from quadtorch.tasks.wind import Wind
 from quadtorch.tasks.reward import HoverReward
+from quadtorch.tasks.wind import Wind
 from quadtorch.utils.rotations import euler_zyx_to_matrix
 
 OBS_MODES = ("state", "features")
@@ -46,7 +46,7 @@ class TaskState(NamedTuple):
     thrust_scale: Tensor  # [N, 1]
     drag_scale: Tensor    # [N, 3]
     # [N, K] per-episode parameters of the task's target (hover: K = 0; track: the reference); the
-    # default lets checkpoints written before this field existed unpickle (restore_state fills it)
+    # default lets checkpoints written before this field existed unpickle (conform_state fills it)
     ref: Tensor | None = None
     obs_noise: Tensor | None = None   # [N, 9] this step's state-observation noise (0 wide when off), see tasks/noise.py
     wind: Tensor | None = None        # [N, 6] the episode's constant force and the gusts, N (0 wide when off), tasks/wind.py
