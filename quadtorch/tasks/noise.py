@@ -17,7 +17,6 @@ The first observation of an episode (before its first step) is noise-free.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -25,6 +24,7 @@ import torch
 from torch import Tensor
 
 from quadtorch.errors import ConfigError
+from quadtorch.tasks.settings import read_settings
 from quadtorch.utils.rotations import exp_so3
 
 STATE_KEYS = ("position", "attitude", "velocity")
@@ -44,24 +44,11 @@ class ObservationNoise:
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any] | None, prefix: str = "task.noise") -> "ObservationNoise":
-        if cfg is None:                       # configs stored before the noise models existed
-            return cls()
-        known = set(cls.__dataclass_fields__)
-        for key in cfg:
-            if key not in known:
-                raise ConfigError(f"{prefix}.{key}", f"unknown noise setting; known: {sorted(known)}")
-        values = {}
-        for key in known:
-            v = cfg.get(key, 0.0)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-                raise ConfigError(f"{prefix}.{key}", f"must be a finite number, got {v!r}")
-            values[key] = float(v)
-            if key != "dropout_value" and values[key] < 0:
-                raise ConfigError(f"{prefix}.{key}", f"must be >= 0, got {v!r}")
+        noise = read_settings(cls, cfg, prefix, signed=("dropout_value",))
         for key in ("dropout", "outlier"):
-            if values[key] > 1:
-                raise ConfigError(f"{prefix}.{key}", f"is a probability, must lie in [0, 1], got {values[key]}")
-        return cls(**values)
+            if getattr(noise, key) > 1:
+                raise ConfigError(f"{prefix}.{key}", f"is a probability, must lie in [0, 1], got {getattr(noise, key)}")
+        return noise
 
     def active(self, obs_mode: str) -> bool:
         """Whether any noise applies to this observation mode."""

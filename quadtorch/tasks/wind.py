@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from quadtorch.errors import ConfigError
+from quadtorch.tasks.settings import read_settings
 
 
 @dataclass(frozen=True)
@@ -29,21 +30,10 @@ class Wind:
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any] | None, prefix: str = "task.wind") -> "Wind":
-        if cfg is None:                       # configs stored before the wind existed
-            return cls()
-        known = set(cls.__dataclass_fields__)
-        for key in cfg:
-            if key not in known:
-                raise ConfigError(f"{prefix}.{key}", f"unknown wind setting; known: {sorted(known)}")
-        values = {}
-        for key in known:
-            v = cfg.get(key, getattr(cls, key))
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)) or float(v) < 0:
-                raise ConfigError(f"{prefix}.{key}", f"must be a finite number >= 0, got {v!r}")
-            values[key] = float(v)
-        if not values["gust_time"] > 0:
-            raise ConfigError(f"{prefix}.gust_time", f"must be positive, got {values['gust_time']}")
-        return cls(**values)
+        wind = read_settings(cls, cfg, prefix)
+        if not wind.gust_time > 0:
+            raise ConfigError(f"{prefix}.gust_time", f"must be positive, got {wind.gust_time}")
+        return wind
 
     @property
     def active(self) -> bool:
