@@ -32,7 +32,7 @@ from quadtorch.errors import ConfigError
 from quadtorch.evaluation import Evaluator
 from quadtorch.evaluation.video import trajectory_video
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
-from quadtorch.evaluation.robustness import with_noise_defaults
+from quadtorch.evaluation.robustness import upgrade_config
 from quadtorch.utils.checkpoint import load_checkpoint
 
 
@@ -42,7 +42,7 @@ def load_policy(checkpoint: str | Path, overrides: list[str] | None = None):
 
     ckpt = load_checkpoint(checkpoint, "checkpoint")
     cfg = OmegaConf.create(ckpt["config"])
-    cfg = with_noise_defaults(cfg)             # runs stored before the noise models: no noise, as they flew
+    cfg = upgrade_config(cfg)             # runs stored before the noise models: no noise, as they flew
     if overrides:
         OmegaConf.set_struct(cfg, True)
         try:

@@ -10,7 +10,7 @@ from omegaconf import OmegaConf
 from quadtorch.config import load_config, make_task
 from quadtorch.errors import ConfigError
 from quadtorch.evaluation.robustness import (perturbation_overrides, robustness_sweep, sweep_kinds,
-                                             with_noise_defaults)
+                                             upgrade_config)
 from quadtorch.training import Run
 
 TINY = ["compile=false", "progress=false", "eval.video=false", "eval.num_envs=8", "task.sim_dt=0.005",
@@ -41,7 +41,7 @@ def test_each_policy_is_swept_over_its_own_observation():
 def test_configs_of_earlier_versions_get_the_noise_free_defaults():
     cfg = OmegaConf.to_container(load_config([]), resolve=True)
     del cfg["task"]["noise"], cfg["task"]["wind"], cfg["eval"]["sweep"]
-    old = with_noise_defaults(OmegaConf.create(cfg))
+    old = upgrade_config(OmegaConf.create(cfg))
     assert all(v == 0.0 for v in old.task.noise.values()) and "levels" in old.eval.sweep
     assert old.task.wind.force_std == 0.0
 

@@ -23,7 +23,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
-from quadtorch.config import make_task  # noqa: E402
+from quadtorch.config import config_dir, make_task  # noqa: E402
 from quadtorch.errors import ConfigError  # noqa: E402
 from quadtorch.evaluation.evaluate import Evaluator  # noqa: E402
 from quadtorch.tasks.noise import FEATURE_KEYS, STATE_KEYS  # noqa: E402
@@ -66,14 +66,12 @@ def sweep_kinds(cfg: DictConfig) -> list[str]:
     return [k for k in levels if k not in other and (only is None or k in only)]
 
 
-def with_noise_defaults(cfg: DictConfig) -> DictConfig:
+def upgrade_config(cfg: DictConfig) -> DictConfig:
     """``cfg`` with the keys that configs stored by earlier versions lack: ``task.noise`` and
     ``task.wind`` blocks with every level 0 (they flew without either) and the ``eval.sweep`` of today's
     ``conf/eval/default.yaml`` (the sweep is not a property of the run)."""
     if "noise" in cfg.task and "wind" in cfg.task and "sweep" in cfg.eval:
         return cfg
-    from quadtorch.config import config_dir
-
     cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     if "noise" not in cfg.task:
         cfg.task.noise = {k: 0.0 for k in STATE_KEYS + FEATURE_KEYS}
@@ -87,8 +85,6 @@ def with_noise_defaults(cfg: DictConfig) -> DictConfig:
 def nominal(cfg: DictConfig) -> DictConfig:
     """``cfg`` on the paper's task, where the sweep starts for every policy (trained with the realism
     models or not): no observation noise, no wind, the randomisation of ``conf/task/hover.yaml``."""
-    from quadtorch.config import config_dir
-
     cfg = cfg.copy()
     OmegaConf.set_struct(cfg, False)
     for key in cfg.task.noise:
@@ -103,7 +99,7 @@ def robustness_sweep(cfg: DictConfig, policy: Callable, progress: Callable[[str]
                      ) -> list[dict[str, Any]]:
     """One row per (perturbation, level): ``return`` (``eval.seconds``), ``success_rate``,
     ``crash_rate`` and ``final_position_error`` (``eval.sweep.seconds``)."""
-    cfg = nominal(with_noise_defaults(cfg))
+    cfg = nominal(upgrade_config(cfg))
     seconds = float(cfg.eval.sweep.seconds)
     rows = []
     for kind in sweep_kinds(cfg):
