@@ -91,9 +91,14 @@ def evaluate_exported(path: str | Path, overrides: list[str]) -> dict:
 _OWN_ARGS = ("checkpoint", "out", "policy", "sweep")
 
 
-def _sweep(cfg, act, out: Path) -> dict:
+def _sweep(cfg, act, out: Path, overrides: list[str]) -> dict:
+    from quadtorch.config import load_config
     from quadtorch.evaluation.robustness import robustness_sweep, sweep_figure, sweep_table
 
+    # the levels are today's conf/eval/default.yaml (with the command line's eval.sweep.*), not the run's
+    cfg = cfg.copy()
+    OmegaConf.set_struct(cfg, False)
+    cfg.eval.sweep = load_config([o for o in overrides if o.startswith("eval.sweep.")]).eval.sweep
     try:
         rows = robustness_sweep(cfg, act, progress=print)
     except ConfigError as e:
@@ -136,7 +141,7 @@ def main(argv: list[str] | None = None) -> dict:
     if sweep not in ("true", "false"):
         raise SystemExit(f"error: sweep: must be true or false, got {args['sweep']!r}")
     if sweep == "true":
-        return _sweep(cfg, act, out)
+        return _sweep(cfg, act, out, overrides)
     evaluator = Evaluator(cfg.eval, partial(make_task, cfg))
     report = {}
     for seconds in (float(cfg.eval.seconds), float(cfg.eval.long_seconds)):

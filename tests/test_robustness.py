@@ -84,3 +84,17 @@ def test_the_sweep_starts_from_the_papers_task_for_a_robust_policy():
     base = nominal(robust)
     plain = load_config([])
     assert base.task.noise == plain.task.noise and base.task.randomization == plain.task.randomization
+
+
+def test_the_sweep_levels_are_todays_not_the_runs(tmp_path):
+    from quadtorch import evaluate
+    from quadtorch.utils.checkpoint import load_checkpoint, save_checkpoint
+
+    Run(load_config(TINY + ["num_envs=8", "iterations=1", "eval.every=1", "policy.hidden=[16]", "export=false",
+                            "threads=2"]), tmp_path).train()
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt", "checkpoint")
+    ckpt["config"]["eval"]["sweep"]["levels"] = {"position": [0.0, 9.0]}     # a run stored with other levels
+    save_checkpoint(tmp_path / "checkpoint.pt", ckpt)
+    report = evaluate.main([f"checkpoint={tmp_path / 'checkpoint.pt'}", "sweep=true", f"out={tmp_path / 'sw'}",
+                            "eval.sweep.only=[position]"])
+    assert [r["level"] for r in report["sweep"]] == list(load_config([]).eval.sweep.levels.position)
