@@ -98,3 +98,11 @@ def test_the_sweep_levels_are_todays_not_the_runs(tmp_path):
     report = evaluate.main([f"checkpoint={tmp_path / 'checkpoint.pt'}", "sweep=true", f"out={tmp_path / 'sw'}",
                             "eval.sweep.only=[position]"])
     assert [r["level"] for r in report["sweep"]] == list(load_config([]).eval.sweep.levels.position)
+
+
+def test_compare_figure_draws_every_policy():
+    from quadtorch.evaluation.robustness import compare_figure
+
+    rows = [{"perturbation": "wind", "level": x, "success_rate": 1 - x, "return": -5.0} for x in (0.0, 0.2)]
+    fig = compare_figure({"a": rows, "b": rows[:1]})
+    assert len(fig.axes[0].lines) == 2

@@ -151,3 +151,23 @@ def sweep_figure(rows: list[Mapping[str, Any]], title: str = "", seconds: float 
         fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def compare_figure(runs: Mapping[str, list[Mapping[str, Any]]], title: str = "", seconds: float = 10.0):
+    """Several policies' sweeps side by side: success rate against the level, one panel per
+    perturbation, one line per policy (``runs[label] = rows``)."""
+    kinds = list(dict.fromkeys(r["perturbation"] for rows in runs.values() for r in rows))
+    fig, axes = plt.subplots(1, len(kinds), figsize=(2.6 * len(kinds), 2.8), squeeze=False, sharey=True)
+    for ax, kind in zip(axes[0], kinds):
+        for label, rows in runs.items():
+            rs = [r for r in rows if r["perturbation"] == kind]
+            if rs:
+                ax.plot([r["level"] for r in rs], [100 * r["success_rate"] for r in rs], "o-", label=label)
+        ax.set_xlabel(f"{kind} ({UNITS[kind]})")
+        ax.set_ylim(-5, 105)
+    axes[0][0].set_ylabel(f"{seconds:g} s success (%)")
+    axes[0][0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
