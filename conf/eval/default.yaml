@@ -33,6 +33,6 @@ sweep:                 # python -m quadtorch.evaluate checkpoint=PATH sweep=true
     dropout: [0.0, 0.02, 0.05, 0.1, 0.2]       # probability per feature and frame
     outlier: [0.0, 0.01, 0.02, 0.05, 0.1]      # probability per feature and frame
     delay: [0.0, 0.01, 0.02, 0.03, 0.04]       # s added to the command delay of training
-    thrust: [0.05, 0.1, 0.15, 0.2, 0.3]        # half-width of the thrust-scale range (training: 0.05)
+    thrust: [0.05, 0.1, 0.15, 0.2, 0.3]        # half-width of the thrust-scale range around 1 (task.randomization.thrust_scale)
     wind: [0.0, 0.05, 0.1, 0.2, 0.4]           # N, std per axis of the episode's constant force (weight: 1.96 N)
     gusts: [0.0, 0.05, 0.1, 0.2, 0.4]          # N, std per axis of the gusts (task.wind.gust_time)

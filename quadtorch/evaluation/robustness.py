@@ -14,6 +14,7 @@ of the episode's constant force, N) and ``gusts`` (that of the gusts, N; ``task.
 """
 from __future__ import annotations
 
+from dataclasses import asdict
 from functools import partial
 from typing import Any, Callable, Mapping
 
@@ -26,7 +27,8 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from quadtorch.config import config_dir, make_task  # noqa: E402
 from quadtorch.errors import ConfigError  # noqa: E402
 from quadtorch.evaluation.evaluate import Evaluator  # noqa: E402
-from quadtorch.tasks.noise import FEATURE_KEYS, STATE_KEYS  # noqa: E402
+from quadtorch.tasks.noise import FEATURE_KEYS, STATE_KEYS, ObservationNoise  # noqa: E402
+from quadtorch.tasks.wind import Wind  # noqa: E402
 
 PERTURBATIONS = STATE_KEYS + FEATURE_KEYS + ("delay", "thrust", "wind", "gusts")
 UNITS = {"position": "m", "attitude": "rad", "velocity": "m/s", "pixel": "px", "dropout": "probability",
@@ -38,8 +40,7 @@ def perturbation_overrides(cfg: DictConfig, kind: str, level: float) -> dict[str
     if kind in STATE_KEYS + FEATURE_KEYS:
         return {f"task.noise.{kind}": float(level)}
     if kind == "delay":
-        nominal = cfg.task.delay if cfg.task.get("delay") is not None else cfg.obs.delay   # older configs: null
-        return {"task.delay": float(nominal) + float(level)}
+        return {"task.delay": float(cfg.task.delay) + float(level)}
     if kind == "wind":
         return {"task.wind.force_std": float(level)}
     if kind == "gusts":
@@ -70,13 +71,15 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
     """``cfg`` with the keys that configs stored by earlier versions lack: ``task.noise`` and
     ``task.wind`` blocks with every level 0 (they flew without either) and the ``eval.sweep`` of today's
     ``conf/eval/default.yaml`` (the sweep is not a property of the run)."""
-    if "noise" in cfg.task and "wind" in cfg.task and "sweep" in cfg.eval:
+    if "noise" in cfg.task and "wind" in cfg.task and "sweep" in cfg.eval and cfg.task.get("delay") is not None:
         return cfg
     cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     if "noise" not in cfg.task:
-        cfg.task.noise = {k: 0.0 for k in STATE_KEYS + FEATURE_KEYS}
+        cfg.task.noise = asdict(ObservationNoise())
     if "wind" not in cfg.task:
-        cfg.task.wind = {"force_std": 0.0, "gust_std": 0.0, "gust_time": 1.0}
+        cfg.task.wind = asdict(Wind())
+    if cfg.task.get("delay") is None:         # stored before the delay was the observation's by interpolation
+        cfg.task.delay = cfg.obs.delay
     if "sweep" not in cfg.eval:
         cfg.eval.sweep = OmegaConf.load(config_dir() / "eval" / "default.yaml").sweep
     return cfg

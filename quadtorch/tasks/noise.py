@@ -60,25 +60,25 @@ class ObservationNoise:
         return STATE_NOISE_DIM if obs_mode == "state" and self.active("state") else 0
 
     def draw(self, obs_mode: str, n: int, n_points: int, generator: torch.Generator, device, dtype
-             ) -> tuple[Tensor, Tensor] | None:
+             ) -> tuple[Tensor, Tensor | None] | None:
         """The step's random numbers ``(normal, uniform)``, or ``None`` when no noise applies."""
         if not self.active(obs_mode):
             return None
         t = dict(generator=generator, device=device, dtype=dtype)
         if obs_mode == "state":
-            return torch.randn(n, STATE_NOISE_DIM, **t), torch.zeros(n, 0, device=device, dtype=dtype)
+            return torch.randn(n, STATE_NOISE_DIM, **t), None
         return torch.randn(n, n_points, 2, **t), torch.rand(n, n_points, 4, **t)
 
     def state_noise(self, normal: Tensor) -> Tensor:
         """``[N, 9]`` noise of the state observation from standard normal numbers."""
-        std = normal.new_tensor([self.position] * 3 + [self.attitude] * 3 + [self.velocity] * 3)
-        return normal * std
+        return torch.cat((normal[:, 0:3] * self.position, normal[:, 3:6] * self.attitude,
+                          normal[:, 6:9] * self.velocity), dim=-1)
 
     def noisy_frame(self, frame: Tensor, normal: Tensor, uniform: Tensor, image_size: tuple[int, int]) -> Tensor:
         """A measured frame ``[N, M, 2]`` (normalised coordinates) from the true one."""
         if self.pixel > 0:
-            scale = frame.new_tensor([2.0 / image_size[0], 2.0 / image_size[1]]) * self.pixel
-            frame = frame + normal * scale
+            frame = frame + torch.stack((normal[..., 0] * (2.0 * self.pixel / image_size[0]),
+                                         normal[..., 1] * (2.0 * self.pixel / image_size[1])), dim=-1)
         if self.outlier > 0:
             wild = 2.0 * uniform[..., 2:4] - 1.0
             frame = torch.where((uniform[..., 1] < self.outlier).unsqueeze(-1), wild, frame)

@@ -50,8 +50,7 @@ class Wind:
 
     def initial(self, normal: Tensor) -> Tensor:
         """``[N, 6]`` ``[F0, G]`` of new episodes from standard normal numbers ``[N, 6]``."""
-        std = normal.new_tensor([self.force_std] * 3 + [self.gust_std] * 3)
-        return normal * std
+        return torch.cat((normal[:, 0:3] * self.force_std, normal[:, 3:6] * self.gust_std), dim=-1)
 
     def advance(self, wind: Tensor, normal: Tensor | None, dt: float) -> Tensor:
         """The wind of the next step (the gusts advanced by one step of ``dt``)."""
