@@ -26,7 +26,7 @@ from quadtorch.dynamics.model import check_grad_mode
 from quadtorch.errors import ConfigError
 from quadtorch.evaluation import EvalResult, Evaluator
 from quadtorch.evaluation.plots import save_figure, trajectory_figure
-from quadtorch.evaluation.video import trajectory_video
+from quadtorch.evaluation.video import tensorboard_video, trajectory_video
 from quadtorch.policies import MLPPolicy, export_policy
 from quadtorch.policies.deploy import FORMATS, export_all, load_exported
 from quadtorch.tasks import task_names
@@ -577,6 +577,7 @@ class Run:
                                          self.task.goal.tolist(), fps=int(cfg.eval.video_fps),
                                          envs=int(cfg.eval.video_envs), camera=self.task.camera,
                                          points=self.task.feature_points))
+            tensorboard_video(self._tb(), "eval/video_10s", video, self.env_steps)
         video_time = time.perf_counter() - started
         throw = None
         if cfg.eval.get("throw", False):

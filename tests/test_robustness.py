@@ -22,13 +22,14 @@ def test_perturbations_map_to_their_settings():
     assert perturbation_overrides(cfg, "pixel", 2.0) == {"task.noise.pixel": 2.0}
     assert perturbation_overrides(cfg, "delay", 0.01) == {"task.delay": pytest.approx(0.06)}
     assert perturbation_overrides(cfg, "thrust", 0.2)["task.randomization.thrust_scale"] == [0.8, 1.2]
+    assert perturbation_overrides(cfg, "mass", 0.2)["task.randomization.mass_scale"] == [0.8, 1.2]
     assert perturbation_overrides(cfg, "wind", 0.1) == {"task.wind.force_std": 0.1}
     with pytest.raises(ConfigError, match="eval.sweep.levels"):
         perturbation_overrides(cfg, "gravity", 1.0)
 
 
 def test_each_policy_is_swept_over_its_own_observation():
-    common = ["delay", "thrust", "wind", "gusts"]
+    common = ["delay", "thrust", "mass", "wind", "gusts"]
     assert sweep_kinds(load_config([])) == ["position", "attitude", "velocity", *common]
     assert sweep_kinds(load_config(["obs=features"])) == ["pixel", "dropout", "outlier", *common]
     assert sweep_kinds(load_config(["eval.sweep.only=[delay]"])) == ["delay"]

@@ -414,6 +414,21 @@ def test_feature_history_differences():
     assert e.value.key == "task.feature_history"
 
 
+@pytest.mark.parametrize("obs", ["state", "features"])
+def test_the_observation_encoder_is_what_the_task_observes_through(obs):
+    """One object maps the raw observation to the policy's (affine, then the history mix): the task
+    observes through it and it inverts exactly."""
+    task = make_task(3, obs=obs, grad="none", delay=0.05, dtype=F64, seed=2)
+    a = task.u_hover.expand(3, 4) + torch.tensor([[1.0, 0.5, -0.5, 0.2]], dtype=F64)
+    for _ in range(3):
+        task.step(a, auto_reset=False)
+    raw = task.raw_observation(task.state)
+    enc = task.encoder
+    assert enc.dim == task.obs_dim and (enc.mix is None) == (obs == "state")
+    assert torch.equal(task.observe(task.state), enc(raw))
+    torch.testing.assert_close(enc.to_raw(enc(raw)), raw, atol=1e-10, rtol=0)
+
+
 @pytest.mark.parametrize("mode", ["project", "mask"])
 def test_feature_observation_finite_when_upside_down(mode):
     task = make_task(2, obs="features", grad="simple", delay=0.05, cam_overrides={"out_of_view": mode},

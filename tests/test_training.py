@@ -53,6 +53,11 @@ def test_bptt_short_run_learns_and_writes_outputs(tmp_path):
                  "policy.pt2", "policy.onnx", "policy.h"):
         assert (tmp_path / name).stat().st_size > 0, name
     assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+    # TensorBoard holds the video too: an animated gif of the 10 s evaluation
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0}).Reload()
+    (video,) = events.Images("eval/video_10s")
+    assert video.encoded_image_string[:6] in (b"GIF89a", b"GIF87a") and video.step == summary["env_steps"]
     # the exported controller flies from raw observations with its scaling inside
     exported = torch.jit.load(str(tmp_path / "policy.pt"))
     task = make_task(cfg, num_envs=4, grad="none")

@@ -8,7 +8,7 @@ import torch
 
 from quadtorch.config import load_config, make_task
 from quadtorch.evaluation import Evaluator
-from quadtorch.evaluation.video import trajectory_video
+from quadtorch.evaluation.video import tensorboard_video, trajectory_video
 
 
 @pytest.mark.parametrize("task", ["hover", "track"])
@@ -26,6 +26,15 @@ def test_video_has_one_frame_per_period_and_the_plotted_vehicles(tmp_path, task)
     assert frames.shape[0] == math.ceil(51 / 2) and frames.shape[-1] == 3      # 50 Hz steps at 25 fps
     assert frames.shape[1] > 100 and frames.shape[2] > 100
     assert frames[0].std() > 0 and not (frames[0] == frames[-1]).all()       # the vehicles moved
+    # and into TensorBoard: every 5th frame at half the size, an animated gif (10 fps of 25)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from torch.utils.tensorboard import SummaryWriter
+    with SummaryWriter(str(tmp_path / "tb")) as writer:
+        n = tensorboard_video(writer, "eval/video", path, step=7, fps=10)
+    assert n == math.ceil(frames.shape[0] / 2)
+    (img,) = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0}).Reload().Images("eval/video")
+    gif = iio.imread(img.encoded_image_string, extension=".gif", index=None)
+    assert img.step == 7 and gif.shape[0] == n and gif.shape[1] == math.ceil(frames.shape[1] / 2)
 
 
 def test_video_needs_the_attitudes(tmp_path):

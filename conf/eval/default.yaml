@@ -25,7 +25,7 @@ sweep:                 # python -m quadtorch.evaluate checkpoint=PATH sweep=true
   only: null           # a list of perturbations to sweep (null: all of them), e.g. [pixel, delay]
   levels:              # the first level of each is the nominal task; a policy is swept over the keys
                        # of its own observation (state: position, attitude, velocity; features: pixel,
-                       # dropout, outlier) and over delay and thrust
+                       # dropout, outlier) and over delay, thrust, mass, wind and gusts
     position: [0.0, 0.01, 0.02, 0.05, 0.1]     # m, std of the position noise
     attitude: [0.0, 0.01, 0.02, 0.05, 0.1]     # rad, std of the attitude noise per axis
     velocity: [0.0, 0.05, 0.1, 0.2, 0.4]       # m/s, std of the velocity noise
@@ -34,5 +34,6 @@ sweep:                 # python -m quadtorch.evaluate checkpoint=PATH sweep=true
     outlier: [0.0, 0.01, 0.02, 0.05, 0.1]      # probability per feature and frame
     delay: [0.0, 0.01, 0.02, 0.03, 0.04]       # s added to the command delay of training
     thrust: [0.05, 0.1, 0.15, 0.2, 0.3]        # half-width of the thrust-scale range around 1 (task.randomization.thrust_scale)
+    mass: [0.0, 0.1, 0.2, 0.3, 0.4]            # half-width of the mass-scale range around 1 (task.randomization.mass_scale)
     wind: [0.0, 0.05, 0.1, 0.2, 0.4]           # N, std per axis of the episode's constant force (weight: 1.96 N)
     gusts: [0.0, 0.05, 0.1, 0.2, 0.4]          # N, std per axis of the gusts (task.wind.gust_time)

@@ -1,9 +1,11 @@
 # @package _global_
 # Training for robustness (`python train.py realism=robust`, features too): the observation noise,
-# thrust range and wind at the middle level of the robustness sweep (conf/eval/default.yaml, sweep),
-# each drawn per step or per episode from the training's seeded generators. Evaluate with
-# `python -m quadtorch.evaluate checkpoint=PATH sweep=true`; docs/results.md compares it with the
-# nominal policy.
+# thrust and mass ranges and wind at the middle level of the robustness sweep (conf/eval/default.yaml,
+# sweep), the other vehicle parameters randomised too, each drawn per step or per episode from the
+# training's seeded generators. A command delay drawn per episode is one more switch
+# (task.randomization.delay=[0.03,0.06], in s; not set here: the state and feature tasks differ).
+# Evaluate with `python -m quadtorch.evaluate checkpoint=PATH sweep=true`; docs/results.md compares
+# it with the nominal policy.
 task:
   noise:
     position: 0.02       # m        (state policies)
@@ -14,6 +16,10 @@ task:
     outlier: 0.02
   randomization:
     thrust_scale: [0.85, 1.15]
+    mass_scale: [0.8, 1.2]
+    inertia_scale: [0.8, 1.2]
+    motor_time_constant_scale: [0.8, 1.25]
+    rate_gain_scale: [0.8, 1.2]
   wind:
     force_std: 0.1       # N
     gust_std: 0.1        # N

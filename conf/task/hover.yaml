@@ -4,10 +4,17 @@ dt: 0.02                 # policy period, s (50 Hz)
 sim_dt: 0.001            # full-model integration step, s (1 kHz)
 episode_steps: 150       # training episode, 3 s
 delay: ${obs.delay}      # command delay in s: the observation's (0.03 state, 0.05 features)
-randomize: true          # per-episode domain randomisation of thrust and drag
-randomization:
+randomize: true          # per-episode domain randomisation (the ranges below; false: the nominal vehicle)
+randomization:           # each episode draws uniformly in [low, high]
   thrust_scale: [0.95, 1.05]
   drag_scale: [0.5, 1.5]  # per axis
+  # [1, 1] and null: off (the paper's task); quadtorch/tasks/vehicle.py
+  mass_scale: [1.0, 1.0]                 # x mass (the rate controller keeps the nominal mass and inertia)
+  inertia_scale: [1.0, 1.0]              # x each principal inertia, per axis
+  motor_time_constant_scale: [1.0, 1.0]  # x motor time constant
+  rate_gain_scale: [1.0, 1.0]            # x each rate-controller gain, per axis
+  delay: null                            # [low, high] s: the command delay per episode, in whole integration
+                                         # steps (replaces task.delay in the simulation)
 noise:                   # observation noise, drawn each step from the step's generator (0: off, the paper's task)
   position: 0.0          # m, std per axis (state observation)
   attitude: 0.0          # rad, std per axis of a random rotation of R (state observation)

@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from quadtorch.algorithms.supervised import fit_epochs
 from quadtorch.errors import ConfigError
-from quadtorch.tasks import HoverTask
+from quadtorch.tasks import HoverTask, TaskState
 
 
 @dataclass
@@ -53,39 +53,43 @@ def load_teacher(path: str | Path, task: HoverTask, key: str = "teacher.policy")
     return lambda raw: teacher(raw.to(torch.float32)).to(task.dtype)
 
 
-def state_labels(task: HoverTask) -> Tensor:
+def state_labels(state: TaskState, goal: Tensor) -> Tensor:
     """The privileged state ``[p - goal (m), vec(R), v (m/s)]`` (15 values) of the auxiliary head."""
-    q = task.state.quad
-    return torch.cat((q.p - task.goal, q.R.reshape(q.p.shape[0], 9), q.v), dim=-1)
+    q = state.quad
+    return torch.cat((q.p - goal, q.R.reshape(q.p.shape[0], 9), q.v), dim=-1)
 
 
 @torch.no_grad()
 def collect_labelled(task: HoverTask, actor: Callable[[Tensor], Tensor], teacher: Callable[[Tensor], Tensor],
                      actor_is_teacher: bool | float, generator: torch.Generator | None = None,
-                     with_state: bool = False) -> tuple[Tensor, ...]:
+                     with_state: bool = False, episodes: torch.Generator | None = None) -> tuple[Tensor, ...]:
     """One episode of every environment flown by the teacher or by ``actor`` (the student, on the
     task's observation); returns the observations and the teacher's actions at the visited states
-    (and, ``with_state``, the :func:`state_labels` there).
+    (and, ``with_state``, the :func:`state_labels` there). Runs on the task's pure interface
+    (``initial_state`` / ``transition``); the task object is not changed.
 
     ``actor_is_teacher`` is a bool, or the probability that an environment is flown by the teacher
-    for the whole episode (drawn per environment from ``generator``)."""
-    task.reset()
+    for the whole episode (drawn per environment from ``generator``). ``episodes``: the generator of
+    the initial states, auto-resets and noise (default: the task's own, the stream the documented
+    DAgger runs used)."""
+    rng = task.generator if episodes is None else episodes
+    state = task.initial_state(rng)
     n = task.num_envs
     if isinstance(actor_is_teacher, bool):
         by_teacher = torch.full((n, 1), actor_is_teacher, device=task.device)
     else:
         u = torch.rand(n, 1, generator=generator, device=task.device, dtype=task.dtype)
         by_teacher = u < float(actor_is_teacher)
-    obs = task.observe(task.state)
+    obs = task.observe(state)
     xs, ys, ss = [], [], []
     for _ in range(task.episode_steps):
-        u_teacher = teacher(task.raw_state_observation(task.state))
+        u_teacher = teacher(task.raw_state_observation(state))
         xs.append(obs)
         ys.append(u_teacher)
         if with_state:
-            ss.append(state_labels(task))
+            ss.append(state_labels(state, task.goal))
         u = torch.where(by_teacher, u_teacher, actor(obs))
-        out = task.step(u, auto_reset=True)
+        state, out = task.transition(state, u, rng, auto_reset=True)
         obs = out.obs
     if with_state:
         return torch.cat(xs), torch.cat(ys), torch.cat(ss)

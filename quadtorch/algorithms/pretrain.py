@@ -35,20 +35,17 @@ class PretrainResult:
 
 @torch.no_grad()
 def collect_dataset(task: HoverTask, policy: nn.Module, steps: int, init: str = "throw") -> tuple[Tensor, Tensor]:
-    """``(observations [envs * steps, obs_dim], targets [envs * steps, 15])`` from the given policy."""
-    saved_init = task.init
-    task.init = init
-    try:
-        task.reset()
-        obs = task.observe(task.state)
-        xs, ys = [], []
-        for _ in range(steps):
-            xs.append(obs)
-            ys.append(task.state_targets())
-            out = task.step(policy(obs), auto_reset=True)
-            obs = out.obs
-    finally:
-        task.init = saved_init
+    """``(observations [envs * steps, obs_dim], targets [envs * steps, 15])`` from the given policy,
+    on the task's pure interface from its own generator (episodes from the ``init`` distribution)."""
+    rng = task.generator
+    state = task.initial_state(rng, init=init)
+    obs = task.observe(state)
+    xs, ys = [], []
+    for _ in range(steps):
+        xs.append(obs)
+        ys.append(task.state_targets(state))
+        state, out = task.transition(state, policy(obs), rng, auto_reset=True, init=init)
+        obs = out.obs
     return torch.cat(xs), torch.cat(ys)
 
 

@@ -41,8 +41,7 @@ def run(cfg: DictConfig) -> dict:
     # the teacher on the shared evaluation (it flies on the state; the evaluator hands it the scaled one)
     s_eval = Evaluator(scfg.eval, partial(make_task, scfg))
     s_task = s_eval.task(float(scfg.eval.seconds))
-    scale, offset = s_task.observation_affine()
-    teacher_metrics = s_eval.run(lambda obs: teacher_fn((obs - offset) / scale)).metrics()
+    teacher_metrics = s_eval.run(lambda obs: teacher_fn(s_task.encoder.to_raw(obs))).metrics()
 
     f_eval = Evaluator(fcfg.eval, partial(make_task, fcfg))
     student = build_policy(fcfg, task)

@@ -55,8 +55,8 @@ def full_substep(state: QuadState, command: Tensor, thrust_scale: Tensor, drag_s
     p, R, v, omega, w, _ = state
     c_cmd = command[..., :1]
     omega_cmd = command[..., 1:]
-    # 1. low-level controller
-    w_cmd = rate_controller(omega, c_cmd, omega_cmd, P)
+    # 1. low-level controller (with its own model of the vehicle where that is randomised)
+    w_cmd = rate_controller(omega, c_cmd, omega_cmd, P if P.controller is None else P.controller)
     # 2. rotor thrusts from the current rotor speeds (randomised thrust coefficient)
     wrench = rotor_wrench(w, thrust_scale, P)
     f_T = wrench[..., :1]
@@ -81,7 +81,8 @@ def full_substep(state: QuadState, command: Tensor, thrust_scale: Tensor, drag_s
     v_next = v + dt * acc
     omega_next = omega + dt * omega_dot
     # 5. exact first-order rotor step
-    decay = math.exp(-dt / P.motor_time_constant)
+    tau_m = P.motor_time_constant
+    decay = torch.exp(-dt / tau_m) if isinstance(tau_m, Tensor) else math.exp(-dt / tau_m)
     w_next = w_cmd + (w - w_cmd) * decay
     w_next = torch.clamp(w_next, P.motor_speed_min, P.motor_speed_max)
     return QuadState(p_next, R_next, v_next, omega_next, w_next, acc)
@@ -103,3 +104,20 @@ def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_sca
     for _ in range(n_substeps):
         state = full_substep(state, command, thrust_scale, drag_scale, P, dt, external)
     return state._replace(R=reorthonormalize(state.R))
+
+
+def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: Tensor, n_substeps: int,
+                        thrust_scale: Tensor, drag_scale: Tensor, P: QuadrotorParams, dt: float,
+                        external: Tensor | None = None) -> tuple[QuadState, QuadState]:
+    """One control interval of ``n_substeps`` full-model steps whose command changes at a step of
+    its own in every environment: steps ``j < split`` ``[N]`` run on ``before`` ``[N, 4]``, the
+    rest on ``after`` (a command delay drawn per episode). Returns the state at the end of the
+    interval (attitude re-orthonormalised) and the state each environment had at its split."""
+    mid = state
+    for j in range(n_substeps):
+        at_split = (split == j).unsqueeze(-1)
+        if j:
+            mid = QuadState(*(torch.where(at_split.reshape(-1, *[1] * (a.dim() - 1)), a, b) for a, b in zip(state, mid)))
+        command = torch.where((split > j).unsqueeze(-1), before, after)
+        state = full_substep(state, command, thrust_scale, drag_scale, P, dt, external)
+    return state._replace(R=reorthonormalize(state.R)), mid

@@ -89,6 +89,27 @@ class LagCoefficients:
                    m_w=col(3, 0, 1 / h), m_a=col(3, 1, 1 / h), m_u=col(3, 2, 1 / h),
                    e=e, e_m=tau * (1.0 - e) / h)
 
+    @classmethod
+    def table(cls, P: QuadrotorParams, sim_dt: float, n_substeps: int) -> "LagCoefficients":
+        """The coefficients of every sub-interval length ``k sim_dt``, ``k = 0 .. n_substeps``, stacked:
+        every field a tensor with ``n_substeps + 1`` rows (``h``, ``e``, ``e_m``: ``[K, 1]``, the rest
+        ``[K, 3]``); row 0 is the empty sub-interval (identity maps, mean = initial value).
+        :meth:`select` picks one row per environment (a command delay drawn per episode)."""
+        ref = P.rate_gains
+        one, zero = torch.ones(3, dtype=ref.dtype, device=ref.device), torch.zeros(3, dtype=ref.dtype, device=ref.device)
+        rows = [cls(0.0, one, zero, zero, zero, one, zero, one, zero, zero, 1.0, 1.0)]
+        rows += [cls.from_params(P, k * sim_dt) for k in range(1, n_substeps + 1)]
+        fields = {}
+        for name in cls.__dataclass_fields__:
+            vals = [getattr(r, name) for r in rows]
+            fields[name] = torch.stack(vals) if isinstance(vals[0], Tensor) else \
+                torch.tensor(vals, dtype=ref.dtype, device=ref.device).unsqueeze(-1)
+        return cls(**fields)
+
+    def select(self, index: Tensor) -> "LagCoefficients":
+        """Row ``index[i]`` of a :meth:`table` for environment ``i`` (fields ``[N, 1]`` / ``[N, 3]``)."""
+        return LagCoefficients(**{name: getattr(self, name)[index] for name in self.__dataclass_fields__})
+
 
 def thrust_and_alpha(motor: Tensor, thrust_scale: Tensor, P: QuadrotorParams) -> tuple[Tensor, Tensor]:
     """Mass-normalised collective thrust ``[N, 1]`` and angular acceleration ``[N, 3]`` of the rotors."""

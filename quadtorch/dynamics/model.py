@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from quadtorch.dynamics.delay import DelaySchedule
-from quadtorch.dynamics.full import QuadState, full_interval
+from quadtorch.dynamics.full import QuadState, full_interval, full_interval_split
 from quadtorch.dynamics.lagged import LagCoefficients
 from quadtorch.dynamics.params import QuadrotorParams
 from quadtorch.dynamics.surrogate import surrogate_step
@@ -40,25 +40,52 @@ class QuadrotorDynamics:
         self.schedule = schedule
         self.grad = check_grad_mode(grad)
         self.lags = tuple(LagCoefficients.from_params(params, h) for h in schedule.durations)
+        self.substeps = sum(schedule.substeps)          # integration steps per control interval
+        self.lag_table = LagCoefficients.table(params, schedule.sim_dt, self.substeps)
 
     def step(self, state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
-             grad: GradMode | None = None, external: Tensor | None = None) -> QuadState:
+             grad: GradMode | None = None, external: Tensor | None = None, split: Tensor | None = None,
+             params: QuadrotorParams | None = None) -> QuadState:
         """``commands``: ``[N, K, 4]``, the delayed command of each sub-interval of the schedule;
         ``grad``: the gradient mode of this step (``None``: the default given at construction);
-        ``external``: an extra world-frame acceleration ``[N, 3]`` (wind; no gradient reaches it)."""
+        ``external``: an extra world-frame acceleration ``[N, 3]`` (wind; no gradient reaches it).
+
+        Per-episode randomisation: ``split`` ``[N]`` (a delay of each environment's own, see
+        :func:`split_commands`) replaces the schedule, ``commands`` then ``[N, 2, 4]``;
+        ``params`` (:meth:`QuadrotorParams.scaled`) is the vehicle the full model simulates, while
+        the surrogate backward stays the nominal vehicle's."""
         P, sched = self.params, self.schedule
         grad = self.grad if grad is None else grad
         if grad in SURROGATE_MODES:
             lags = self.lags if grad == "lagged" else None
             return surrogate_step(state, commands, thrust_scale, drag_scale, P, sched.substeps, sched.sim_dt, lags,
-                                  external)
+                                  external, split, params, self.lag_table)
         if grad == "none":
             with torch.no_grad():
-                return self._full(state.detach(), commands.detach(), thrust_scale, drag_scale, external)
-        return self._full(state, commands, thrust_scale, drag_scale, external)
+                return self._full(state.detach(), commands.detach(), thrust_scale, drag_scale, external, split, params)
+        return self._full(state, commands, thrust_scale, drag_scale, external, split, params)
 
-    def _full(self, state, commands, thrust_scale, drag_scale, external=None) -> QuadState:
+    def _full(self, state, commands, thrust_scale, drag_scale, external=None, split=None, params=None) -> QuadState:
+        P = self.params if params is None else params
+        if split is not None:
+            return full_interval_split(state, commands[:, 0], commands[:, 1], split, self.substeps, thrust_scale,
+                                       drag_scale, P, self.schedule.sim_dt, external)[0]
         for k, n in enumerate(self.schedule.substeps):
-            state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, self.params, self.schedule.sim_dt,
+            state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, P, self.schedule.sim_dt,
                                   external)
         return state
+
+
+def split_commands(history: Tensor, delay_steps: Tensor, substeps: int) -> tuple[Tensor, Tensor]:
+    """The commands of one control interval under a delay of each environment's own.
+
+    ``history[:, j]`` is the command issued ``j`` steps back (this step's at 0); ``delay_steps``
+    ``[N]`` the delay in integration steps, ``substeps`` per control interval. With
+    ``delay = n substeps + r`` the first ``r`` integration steps run on the command issued ``n + 1``
+    steps back and the rest on the one issued ``n`` back (:func:`delay_schedule`, per environment).
+    Returns ``commands`` ``[N, 2, 4]`` (those two, gathered: differentiable) and ``split`` = ``r``."""
+    n = torch.div(delay_steps, substeps, rounding_mode="floor")
+    r = delay_steps - n * substeps
+    idx = torch.stack((n + 1, n), dim=1).clamp(max=history.shape[1] - 1)
+    commands = torch.gather(history, 1, idx.unsqueeze(-1).expand(-1, -1, history.shape[-1]))
+    return commands, r

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 import torch
@@ -61,6 +61,9 @@ class QuadrotorParams:
     rotor_inertia: float
     kappa: float             # yaw (drag) torque per unit rotor thrust, m
     drag_coefficient: Tensor  # [3] 0.5 rho C_d A_f per body axis
+    # the flight controller's model of the vehicle (mass and inertia of the rate controller and
+    # mixer, its gains); None: the vehicle itself. Differs where the vehicle is randomised.
+    controller: "QuadrotorParams | None" = None
 
     @property
     def hover_motor_speed(self) -> float:
@@ -75,6 +78,19 @@ class QuadrotorParams:
     def collective_thrust_bounds(self) -> tuple[float, float]:
         """Mass-normalised collective thrust range ``[4 f_min / m, 4 f_max / m]``."""
         return 4.0 * self.thrust_min / self.mass, 4.0 * self.thrust_max / self.mass
+
+    def scaled(self, mass: Tensor, inertia: Tensor, motor_time_constant: Tensor, rate_gains: Tensor
+               ) -> "QuadrotorParams":
+        """A batch of vehicles around this one (per-episode randomisation): the scales ``mass``
+        ``[N, 1]``, ``inertia`` ``[N, 3]`` and ``motor_time_constant`` ``[N, 1]`` change the
+        physical vehicle, ``rate_gains`` ``[N, 3]`` the gains of its rate controller, which keeps
+        the nominal mass and inertia in its mixer (a flight controller knows the nominal vehicle,
+        not the true one). The full model reads the batched fields by broadcasting; the derived
+        scalars (:attr:`hover_motor_speed`, the thrust bounds) stay the nominal ones."""
+        J = self.inertia * inertia
+        controller = replace(self, rate_gains=self.rate_gains * rate_gains)
+        return replace(self, mass=self.mass * mass, inertia=J, inertia_inv=1.0 / J,
+                       motor_time_constant=self.motor_time_constant * motor_time_constant, controller=controller)
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any], device: torch.device | str = "cpu",

@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from quadtorch.dynamics.full import QuadState, full_interval
+from quadtorch.dynamics.full import QuadState, full_interval, full_interval_split
 from quadtorch.dynamics.lagged import (LagCoefficients, lagged_step_vjp, thrust_and_alpha, thrust_and_alpha_vjp,
                                        thrust_and_alpha_vjp_inverse)
 from quadtorch.dynamics.params import QuadrotorParams
@@ -37,25 +37,47 @@ class SurrogateStep(torch.autograd.Function):
     ``commands`` is ``[N, K, 4]``, one command per sub-interval; ``substeps[k]`` integration
     steps of length ``sim_dt`` run under ``commands[:, k]``. Gradients reach ``p, R, v`` and
     ``commands`` (and, with ``lags``, ``omega`` and ``motor``); the acceleration carries none.
+
+    A command delay drawn per episode: ``split`` ``[N]`` gives each environment its own point in
+    the interval of ``sum(substeps)`` steps where ``commands[:, 1]`` takes over from
+    ``commands[:, 0]``; the backward then runs the cheap model over the two sub-intervals of
+    that environment's lengths (the lagged model's coefficients from ``lag_table``,
+    :meth:`LagCoefficients.table`; ``lags`` only switches it on). ``sim_params``: the parameters
+    the forward pass simulates (randomised per episode, :meth:`QuadrotorParams.scaled`); the
+    backward keeps ``params``, the nominal vehicle, so the gradient's cost does not change.
     """
 
     @staticmethod
     def forward(ctx, p: Tensor, R: Tensor, v: Tensor, omega: Tensor, commands: Tensor, motor: Tensor,
                 acc: Tensor, thrust_scale: Tensor, drag_scale: Tensor, params: QuadrotorParams,
                 substeps: tuple[int, ...], sim_dt: float, lags: tuple[LagCoefficients, ...] | None = None,
-                external: Tensor | None = None):
+                external: Tensor | None = None, split: Tensor | None = None,
+                sim_params: QuadrotorParams | None = None, lag_table: LagCoefficients | None = None):
         state = QuadState(p, R, v, omega, motor, acc)
+        sim = params if sim_params is None else sim_params
         saved = []
-        for k, n in enumerate(substeps):
-            saved.append(state.R)
+        if split is None:
+            for k, n in enumerate(substeps):
+                saved.append(state.R)
+                if lags is not None:
+                    saved.append(state.omega)
+                    saved.append(state.motor)
+                state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, sim, sim_dt, external)
+            ctx.durations = tuple(n * sim_dt for n in substeps)
+        else:
+            n = sum(substeps)
+            start = state
+            state, mid = full_interval_split(state, commands[:, 0], commands[:, 1], split, n, thrust_scale,
+                                             drag_scale, sim, sim_dt, external)
+            for sub in (start, mid):
+                saved += [sub.R] if lags is None else [sub.R, sub.omega, sub.motor]
+            h0 = split.unsqueeze(-1).to(p.dtype) * sim_dt
+            ctx.durations = (h0, n * sim_dt - h0)
             if lags is not None:
-                saved.append(state.omega)
-                saved.append(state.motor)
-            state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, params, sim_dt, external)
+                lags = (lag_table.select(split), lag_table.select(n - split))
         if lags is not None:
             saved.append(state.motor)
         ctx.save_for_backward(commands, thrust_scale, *saved)
-        ctx.durations = tuple(n * sim_dt for n in substeps)
         ctx.params = params
         ctx.lags = lags
         if lags is None:
@@ -89,13 +111,16 @@ class SurrogateStep(torch.autograd.Function):
             g_omega_in = g_omega
             g_motor_in = thrust_and_alpha_vjp(saved[2], s, P, g_c, g_alpha)
         return (g_p, g_R, g_v, g_omega_in, torch.stack(grads, dim=1), g_motor_in,
-                None, None, None, None, None, None, None, None)
+                None, None, None, None, None, None, None, None, None, None, None)
 
 
 def surrogate_step(state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
                    params: QuadrotorParams, substeps: tuple[int, ...], sim_dt: float,
-                   lags: tuple[LagCoefficients, ...] | None = None, external: Tensor | None = None) -> QuadState:
+                   lags: tuple[LagCoefficients, ...] | None = None, external: Tensor | None = None,
+                   split: Tensor | None = None, sim_params: QuadrotorParams | None = None,
+                   lag_table: LagCoefficients | None = None) -> QuadState:
     """Functional wrapper of :class:`SurrogateStep` on a :class:`QuadState`."""
     out = SurrogateStep.apply(state.p, state.R, state.v, state.omega, commands, state.motor, state.acc,
-                              thrust_scale, drag_scale, params, tuple(substeps), float(sim_dt), lags, external)
+                              thrust_scale, drag_scale, params, tuple(substeps), float(sim_dt), lags, external,
+                              split, sim_params, lag_table)
     return QuadState(*out)

@@ -8,9 +8,10 @@ once for ``eval.seconds`` (the return) and once for ``eval.sweep.seconds`` (succ
 
 Perturbations: the observation noise of ``task.noise`` (the keys of the policy's observation:
 position, attitude, velocity for state policies; pixel, dropout, outlier for feature policies),
-``delay`` (seconds added to the command delay the policy was trained with), ``thrust`` (the
-half-width of the per-episode thrust-scale range, centred on 1), ``wind`` (the standard deviation
-of the episode's constant force, N) and ``gusts`` (that of the gusts, N; ``task.wind``).
+``delay`` (seconds added to the command delay the policy was trained with), ``thrust`` and
+``mass`` (the half-width of the per-episode thrust-scale or mass-scale range, centred on 1),
+``wind`` (the standard deviation of the episode's constant force, N) and ``gusts`` (that of the
+gusts, N; ``task.wind``).
 """
 from __future__ import annotations
 
@@ -30,9 +31,9 @@ from quadtorch.evaluation.evaluate import Evaluator  # noqa: E402
 from quadtorch.tasks.noise import FEATURE_KEYS, STATE_KEYS, ObservationNoise  # noqa: E402
 from quadtorch.tasks.wind import Wind  # noqa: E402
 
-PERTURBATIONS = STATE_KEYS + FEATURE_KEYS + ("delay", "thrust", "wind", "gusts")
+PERTURBATIONS = STATE_KEYS + FEATURE_KEYS + ("delay", "thrust", "mass", "wind", "gusts")
 UNITS = {"position": "m", "attitude": "rad", "velocity": "m/s", "pixel": "px", "dropout": "probability",
-         "outlier": "probability", "delay": "s added", "thrust": "± thrust scale", "wind": "N", "gusts": "N"}
+         "outlier": "probability", "delay": "s added", "thrust": "± thrust scale", "mass": "± mass scale", "wind": "N", "gusts": "N"}
 
 
 def perturbation_overrides(cfg: DictConfig, kind: str, level: float) -> dict[str, Any]:
@@ -47,6 +48,8 @@ def perturbation_overrides(cfg: DictConfig, kind: str, level: float) -> dict[str
         return {"task.wind.gust_std": float(level)}
     if kind == "thrust":
         return {"task.randomize": True, "task.randomization.thrust_scale": [1.0 - float(level), 1.0 + float(level)]}
+    if kind == "mass":
+        return {"task.randomize": True, "task.randomization.mass_scale": [1.0 - float(level), 1.0 + float(level)]}
     raise ConfigError("eval.sweep.levels", f"unknown perturbation {kind!r}; known: {list(PERTURBATIONS)}")
 
 

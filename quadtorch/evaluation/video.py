@@ -1,7 +1,7 @@
 """Rollout videos of an evaluation: a 3D view of the vehicles flying (trails, body axes, goal or
 reference) beside the camera's image of the 7 ground features of each vehicle. Frames are drawn
 with matplotlib and encoded by imageio: mp4 through its ffmpeg plugin, a gif where ffmpeg is
-missing."""
+missing. :func:`tensorboard_video` puts the same video into a run's TensorBoard log."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -115,3 +115,23 @@ def _crash_steps(result: EvalResult, k: int) -> np.ndarray:
     moved = np.abs(np.diff(pos, axis=0)).sum(-1) > 0                  # [T, k]
     last = np.where(moved.any(0), moved.shape[0] - np.argmax(moved[::-1], axis=0), 0)
     return np.where(result.crashed.numpy()[:k], last, pos.shape[0])
+
+
+def tensorboard_video(writer, tag: str, video: str | Path, step: int, fps: int = 10, shrink: int = 2) -> int:
+    """Add the video file ``video`` to the TensorBoard ``writer`` (a ``SummaryWriter``) as ``tag`` at
+    ``step``: an animated gif in the Images tab, as ``SummaryWriter.add_video`` makes, at ``fps``
+    frames per second of real time and 1/``shrink`` of the size. (``add_video`` itself needs moviepy
+    1.x; imageio, which wrote the file, encodes the gif here.) Returns the number of frames."""
+    import imageio.v3 as iio
+    from tensorboard.compat.proto.summary_pb2 import Summary
+
+    meta = iio.immeta(video)
+    src_fps = float(meta.get("fps") or 1000.0 / float(meta.get("duration") or 40.0))
+    every = max(1, int(round(src_fps / fps)))
+    frames = [np.asarray(f)[::shrink, ::shrink, :3] for i, f in enumerate(iio.imiter(video)) if i % every == 0]
+    gif = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=1000.0 * every / src_fps, loop=0)
+    h, w, c = frames[0].shape
+    image = Summary.Image(height=h, width=w, colorspace=c, encoded_image_string=gif)
+    writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+    writer.flush()
+    return len(frames)

@@ -89,15 +89,16 @@ class ExportedPolicy(nn.Module):
 
 
 def export_policy(policy: nn.Module, task, path: str) -> str:
-    """Save ``policy`` as a TorchScript :class:`ExportedPolicy` (CPU, float32) at ``path``."""
+    """Save ``policy`` as a TorchScript :class:`ExportedPolicy` (CPU, float32) at ``path``, with the
+    task's observation encoder (:class:`~quadtorch.tasks.observation.ObservationEncoder`) and action
+    limits folded in."""
     import copy
 
-    scale, offset = task.observation_affine()
-    mix = task.observation_mix()
+    enc = task.encoder                                                # the observation encoder of training
     inner = policy.net if isinstance(policy, MLPPolicy) else policy   # plain modules script cleanly
     net = copy.deepcopy(inner).to("cpu", torch.float32).eval()
-    module = ExportedPolicy(net, scale.cpu().float(), offset.cpu().float(), task.action_low.cpu().float(),
-                            task.action_high.cpu().float(), None if mix is None else mix.cpu().float())
+    module = ExportedPolicy(net, enc.scale.cpu().float(), enc.offset.cpu().float(), task.action_low.cpu().float(),
+                            task.action_high.cpu().float(), None if enc.mix is None else enc.mix.cpu().float())
     scripted = torch.jit.script(module)
     tmp = f"{path}.tmp"
     scripted.save(tmp)

@@ -9,20 +9,23 @@ outside it from the task's seeded ``torch.Generator``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Mapping, NamedTuple
 
 import torch
 from torch import Tensor
 
 from quadtorch.dynamics import QuadrotorDynamics, QuadrotorParams, QuadState, delay_schedule
+from quadtorch.dynamics.model import split_commands
 from quadtorch.dynamics.model import check_grad_mode
 from quadtorch.dynamics.params import rate_loop_spectral_radius
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.sensors import DoubleSphereCamera
 from quadtorch.tasks.noise import ObservationNoise
+from quadtorch.tasks.observation import ObservationEncoder
 from quadtorch.tasks.registry import register_task
 from quadtorch.tasks.reward import HoverReward
+from quadtorch.tasks.vehicle import VehicleRandomization
 from quadtorch.tasks.wind import Wind
 from quadtorch.utils.rotations import euler_zyx_to_matrix
 
@@ -50,6 +53,7 @@ class TaskState(NamedTuple):
     ref: Tensor | None = None
     obs_noise: Tensor | None = None   # [N, 9] this step's state-observation noise (0 wide when off), see tasks/noise.py
     wind: Tensor | None = None        # [N, 6] the episode's constant force and the gusts, N (0 wide when off), tasks/wind.py
+    vehicle: Tensor | None = None     # [N, 9] the episode's vehicle scales and delay (0 wide when off), tasks/vehicle.py
 
 
 class StepOutput(NamedTuple):
@@ -229,11 +233,19 @@ class HoverTask:
         for key, (lo, hi) in (("thrust_scale", self.thrust_range), ("drag_scale", self.drag_range)):
             if not 0 <= lo <= hi:
                 raise ConfigError(f"task.randomization.{key}", f"must be [low, high] with 0 <= low <= high, got {[lo, hi]}")
+        vehicle = VehicleRandomization.from_config(rnd, self.sim_dt)
+        self.vehicle_rand = vehicle if self.randomize else VehicleRandomization()
+        heaviest = self.params.mass * self.params.gravity * self.vehicle_rand.mass_scale[1]
         lift = 4 * self.params.max_rotor_thrust * (self.thrust_range[0] if self.randomize else 1.0)
-        if lift <= self.params.mass * self.params.gravity:
-            key = "task.randomization.thrust_scale" if self.randomize and self.thrust_range[0] < 1.0 else "quadrotor.thrust_max"
+        if lift <= heaviest:
+            key = "task.randomization.mass_scale" if self.vehicle_rand.mass_scale[1] > 1.0 else \
+                "task.randomization.thrust_scale" if self.randomize and self.thrust_range[0] < 1.0 else "quadrotor.thrust_max"
             raise ConfigError(key, f"four rotors give at most {lift:.3g} N, which cannot lift the "
-                                   f"{self.params.mass * self.params.gravity:.3g} N vehicle")
+                                   f"{heaviest:.3g} N vehicle")
+        self._check_randomized_rate_loop()
+        if self.vehicle_rand.delay is not None and self.vehicle_rand.delay[1] >= episode_s:
+            raise ConfigError("task.randomization.delay", f"a command delay of {self.vehicle_rand.delay[1]:g} s is "
+                                                          f"not shorter than the {episode_s:g} s episode")
         self.box_low = torch.tensor(_floats(task_cfg, "box_low", 3), **t)
         self.box_high = torch.tensor(_floats(task_cfg, "box_high", 3), **t)
         if not bool((self.box_high > self.box_low).all()):
@@ -272,7 +284,11 @@ class HoverTask:
         self.u_hover = torch.tensor([self.params.gravity, 0.0, 0.0, 0.0], **t)
         self.v_bound = _number(task_cfg, "obs_velocity_bound")
         self.n_actions_obs = _number(task_cfg, "action_history", integer=True, strict=False)
-        self.history = max(self.schedule.history, self.n_actions_obs, 1)
+        self._substeps = self.dynamics.substeps
+        self._delay_steps = round(self.delay / self.sim_dt)
+        longest = self.vehicle_rand.max_delay_steps(self._delay_steps, self.sim_dt) // self._substeps + 2
+        self.history = max(self.schedule.history, self.n_actions_obs, 1,
+                           longest if self.vehicle_rand.delay is not None else 1)
 
         feats = task_cfg["features"]
         self.feature_points = torch.tensor([[float(x), float(y), 0.0] for x, y in feats], **t)
@@ -302,9 +318,7 @@ class HoverTask:
         self.noise = ObservationNoise.from_config(task_cfg.get("noise"))
         self.wind = Wind.from_config(task_cfg.get("wind"))
         self._obs_noise_dim = self.noise.state_dim(obs)
-        self._obs_affine = self.observation_affine()
-        mix = self.observation_mix()
-        self._obs_mix_t = None if mix is None else mix.T.contiguous()
+        self.encoder = ObservationEncoder(*self.observation_affine(), self.observation_mix())
         self.generator = torch.Generator(device=self.device)
         self.seed(seed)
         self.compiled = bool(compile)
@@ -349,6 +363,8 @@ class HoverTask:
         g = torch.randn(n, _N_NORMAL, generator=g_, device=self.device, dtype=self.dtype)
         if self.wind.active:                  # drawn after the rest: the initial states stay those without wind
             g = torch.cat((g, torch.randn(n, self.wind.dim, generator=g_, device=self.device, dtype=self.dtype)), -1)
+        if self.vehicle_rand.active:          # uniform numbers, carried behind the normal ones
+            g = torch.cat((g, torch.rand(n, self.vehicle_rand.dim, generator=g_, device=self.device, dtype=self.dtype)), -1)
         return u, g
 
     def _reset_from_noise(self, uniform: Tensor, normal: Tensor, dist: "InitDistribution | InitMixture") -> TaskState:
@@ -374,8 +390,11 @@ class HoverTask:
         else:
             thrust_scale = torch.ones(n, 1, **t)
             drag_scale = torch.ones(n, 3, **t)
+        w = _N_NORMAL + self.wind.dim
+        vehicle = self.vehicle_rand.initial(normal[:, w:], self._delay_steps, self.sim_dt) if self.vehicle_rand.active \
+            else None
         return self._initial_state(p, R, v, omega, thrust_scale, drag_scale, ref,
-                                   self.wind.initial(normal[:, _N_NORMAL:]) if self.wind.active else None)
+                                   self.wind.initial(normal[:, _N_NORMAL:w]) if self.wind.active else None, vehicle)
 
     # the start of an episode, where a task's target shapes it (hover: the box, at rest)
     reference_noise_dim = 0      # uniform numbers per reset that draw_reference takes (the last columns)
@@ -394,7 +413,7 @@ class HoverTask:
         return v_noise
 
     def _initial_state(self, p, R, v, omega, thrust_scale, drag_scale, ref: Tensor | None = None,
-                       wind: Tensor | None = None) -> TaskState:
+                       wind: Tensor | None = None, vehicle: Tensor | None = None) -> TaskState:
         n = p.shape[0]
         t = dict(device=self.device, dtype=self.dtype)
         motor = torch.full((n, 4), self.params.hover_motor_speed, **t)
@@ -409,7 +428,35 @@ class HoverTask:
             ref = torch.zeros(n, 0, **t)
         return TaskState(quad, u_hist, features, torch.zeros(n, dtype=torch.long, device=self.device),
                          thrust_scale, drag_scale, ref, torch.zeros(n, self._obs_noise_dim, **t),
-                         torch.zeros(n, self.wind.dim, **t) if wind is None else wind)
+                         torch.zeros(n, self.wind.dim, **t) if wind is None else wind,
+                         self._nominal_vehicle(n) if vehicle is None else vehicle)
+
+    def _nominal_vehicle(self, n: int) -> Tensor:
+        """``TaskState.vehicle`` of the nominal vehicle and delay (``[N, 0]`` without randomisation)."""
+        t = dict(device=self.device, dtype=self.dtype)
+        if not self.vehicle_rand.active:
+            return torch.zeros(n, 0, **t)
+        row = torch.ones(self.vehicle_rand.dim, **t)
+        row[-1] = float(self._delay_steps)
+        return row.expand(n, -1).clone()
+
+    def _check_randomized_rate_loop(self) -> None:
+        """The body-rate loop must settle for every vehicle the ranges allow (highest gain, both
+        ends of the motor time constant; the controller's inertia is the nominal one, so the loop
+        gain scales with gain / inertia)."""
+        vr = self.vehicle_rand
+        if not vr.scales_vehicle:
+            return
+        gain = vr.rate_gain_scale[1] / vr.inertia_scale[0]
+        for tau in vr.motor_time_constant_scale:
+            P = replace(self.params, rate_gains=self.params.rate_gains * gain,
+                        motor_time_constant=self.params.motor_time_constant * tau)
+            rho = rate_loop_spectral_radius(P, self.sim_dt)
+            if not rho < 1.0:
+                raise ConfigError("task.randomization.rate_gain_scale",
+                                  f"a gain scale of {vr.rate_gain_scale[1]:g} (inertia scale {vr.inertia_scale[0]:g}, "
+                                  f"motor time constant scale {tau:g}) makes the body-rate loop unstable at "
+                                  f"task.sim_dt = {self.sim_dt:g} s (spectral radius {rho:.3f} >= 1)")
 
     def initial_state(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         """Pure reset: ``n`` (default ``num_envs``) initial states of the ``init`` distribution
@@ -554,12 +601,8 @@ class HoverTask:
 
     def observe(self, state: TaskState) -> Tensor:
         """Observation ``[N, obs_dim]`` of a task state (differentiable): the raw observation through
-        :meth:`observation_affine`, then :meth:`observation_mix`."""
-        scale, offset = self._obs_affine
-        obs = self.raw_observation(state) * scale + offset
-        if self._obs_mix_t is not None:
-            obs = obs @ self._obs_mix_t
-        return obs
+        the task's :attr:`encoder` (:meth:`observation_affine`, then :meth:`observation_mix`)."""
+        return self.encoder(self.raw_observation(state))
 
     def state_targets(self, state: TaskState | None = None) -> Tensor:
         """The 15-value regression target of pretraining: ``[p scaled to the box, vec(R), v / v_bound]``."""
@@ -593,20 +636,29 @@ class HoverTask:
 
     def step_core(self, state: TaskState, action: Tensor, noise: tuple[Tensor, Tensor] | None,
                   grad: str | None = None, obs_rand: tuple[Tensor, Tensor] | None = None,
-                  wind_rand: Tensor | None = None) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
+                  wind_rand: Tensor | None = None, init: str | None = None
+                  ) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
         """Pure step: ``(state, action, reset noise or None) -> (state', obs', reward, terminated, truncated, quad')``.
 
         ``noise`` is the ``(uniform, normal)`` draw of :meth:`_draw_noise`: the environments that end
         restart from the initial states it maps to (in the same compiled graph as the step).
         ``grad``: the gradient mode of this step (``None``: the task's). ``obs_rand``: the
         observation noise's draw (:meth:`ObservationNoise.draw`), ``None`` when it is off;
-        ``wind_rand``: the gusts' normal numbers ``[N, 3]`` (``None``: no gusts)."""
+        ``wind_rand``: the gusts' normal numbers ``[N, 3]`` (``None``: no gusts). ``init``: the
+        distribution the ended episodes restart from (``None``: the task's)."""
         u = self.clip_action(action)
         u_prev = state.u_hist[:, 0]
         hist = torch.cat((u.unsqueeze(1), state.u_hist[:, :-1]), dim=1)          # hist[:, j] = u_{t-j}
-        commands = torch.stack([hist[:, lag] for lag in self.schedule.lags], dim=1)
+        vr, vehicle, split = self.vehicle_rand, None, None
+        if vr.delay is None:
+            commands = torch.stack([hist[:, lag] for lag in self.schedule.lags], dim=1)
+        else:
+            commands, split = split_commands(hist, VehicleRandomization.delay_of(state.vehicle), self._substeps)
+        if vr.scales_vehicle:
+            vehicle = VehicleRandomization.params(self.params, state.vehicle)
+        mass = self.params.mass if vehicle is None else vehicle.mass
         quad = self.dynamics.step(state.quad, commands, state.thrust_scale, state.drag_scale, grad,
-                                  Wind.acceleration(state.wind, self.params.mass))
+                                  Wind.acceleration(state.wind, mass), split, vehicle)
 
         finite = torch.isfinite(quad.p).all(-1) & torch.isfinite(quad.v).all(-1) & \
             torch.isfinite(quad.R).flatten(1).all(-1) & torch.isfinite(quad.omega).all(-1)
@@ -630,9 +682,9 @@ class HoverTask:
         else:
             features = state.features
         nxt = TaskState(quad, hist, features, t_next, state.thrust_scale, state.drag_scale, state.ref,
-                        state.obs_noise, self.wind.advance(state.wind, wind_rand, self.dt))
+                        state.obs_noise, self.wind.advance(state.wind, wind_rand, self.dt), state.vehicle)
         if noise is not None:
-            fresh = self._reset_from_noise(noise[0], noise[1], self.init_distributions[self.init])
+            fresh = self._reset_from_noise(noise[0], noise[1], self.init_distributions[self.init if init is None else init])
             done = terminated | truncated
             nxt = merge_states(done, fresh, nxt)
         if obs_rand is not None:              # measured, not true: the newest frame, or this step's state noise
@@ -657,14 +709,16 @@ class HoverTask:
         return out
 
     def transition(self, state: TaskState, action: Tensor, generator: torch.Generator | None = None,
-                   grad: str | None = None, auto_reset: bool | None = None) -> tuple[TaskState, StepOutput]:
+                   grad: str | None = None, auto_reset: bool | None = None, init: str | None = None
+                   ) -> tuple[TaskState, StepOutput]:
         """Pure step: ``(state, action) -> (next state, output)``; the task's own :attr:`state` is
         untouched.
 
         With ``auto_reset`` (default: when a ``generator`` is given) the episodes that end restart
         from initial states drawn from ``generator``; otherwise they are left where they ended (the
-        caller decides). Observation noise, when configured, is drawn from ``generator`` too.
-        ``grad`` is the gradient mode of this step (``None``: the task's own)."""
+        caller decides), from the ``init`` distribution (``None``: the task's). Observation noise, when
+        configured, is drawn from ``generator`` too. ``grad`` is the gradient mode of this step
+        (``None``: the task's own)."""
         n = state.t.shape[0]
         auto_reset = generator is not None if auto_reset is None else bool(auto_reset)
         if generator is None and (auto_reset or self.noise.active(self.obs_mode) or self.wind.gusting):
@@ -680,12 +734,16 @@ class HoverTask:
             check_grad_mode(grad)
         if (self.grad if grad is None else grad) == "none":
             action = action.detach()          # grad="none": no graph at all, not even through the action terms
-        noise = self._draw_noise(n, self.init, generator) if auto_reset else None
+        init = self.init if init is None else init
+        if init not in INIT_MODES:
+            raise ConfigError("init", f"must be one of {INIT_MODES}, got {init!r}")
+        noise = self._draw_noise(n, init, generator) if auto_reset else None
         obs_rand = None if generator is None else self.noise.draw(
             self.obs_mode, n, self.feature_points.shape[0], generator, self.device, self.dtype)
         wind_rand = None if generator is None or not self.wind.gusting else torch.randn(
             n, 3, generator=generator, device=self.device, dtype=self.dtype)
-        nxt, obs, reward, terminated, truncated, quad = self._step_fn(state, action, noise, grad, obs_rand, wind_rand)
+        nxt, obs, reward, terminated, truncated, quad = self._step_fn(
+            state, action, noise, grad, obs_rand, wind_rand, None if init == self.init else init)
         return nxt, StepOutput(obs, reward, terminated, truncated, quad)
 
     def state_snapshot(self) -> TaskState:
@@ -703,6 +761,8 @@ class HoverTask:
             state = state._replace(obs_noise=torch.zeros_like(ref.obs_noise[:1]).expand(n, -1).clone())
         if state.wind is None:
             state = state._replace(wind=torch.zeros_like(ref.wind[:1]).expand(n, -1).clone())
+        if state.vehicle is None:
+            state = state._replace(vehicle=self._nominal_vehicle(n))
         return _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
 
     def restore_state(self, state: TaskState) -> None:

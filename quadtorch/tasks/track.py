@@ -82,8 +82,8 @@ class TrackTask(HoverTask):
         return v0 + v_noise
 
     def _initial_state(self, p, R, v, omega, thrust_scale, drag_scale, ref: Tensor | None = None,
-                       wind: Tensor | None = None) -> TaskState:
+                       wind: Tensor | None = None, vehicle: Tensor | None = None) -> TaskState:
         if ref is None:         # a state given by pose (state_from): the reference of mid-range noise
             ref = self.reference.draw(torch.full((p.shape[0], self.reference.noise_dim), 0.5, device=p.device,
                                                  dtype=p.dtype))
-        return super()._initial_state(p, R, v, omega, thrust_scale, drag_scale, ref, wind)
+        return super()._initial_state(p, R, v, omega, thrust_scale, drag_scale, ref, wind, vehicle)
