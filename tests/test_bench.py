@@ -198,3 +198,19 @@ def test_iteration_cost_end_to_end(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "quadtorch.bench.iteration_cost", "--modes", "simple,none"],
                          capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert bad.returncode != 0 and "--modes" in bad.stderr
+
+
+def test_sim_speed_runs_every_mode_and_prints_the_ratios(tmp_path, capsys):
+    from quadtorch.bench.sim_speed import MODES, main
+
+    rows = main(["--envs", "1,3", "--steps", "4", "--repeats", "1", "--no-compile", "--hidden", "16",
+                 "--json", str(tmp_path / "speed.json")])
+    assert {(r["envs"], r["mode"]) for r in rows} == {(n, m) for n in (1, 3) for m in MODES}
+    assert all(r["steps_per_s"] > 0 for r in rows)
+    out = capsys.readouterr().out
+    assert "Ratio to the policy alone" in out
+    ratio_rows = [line for line in out.splitlines() if line.startswith("| 3 |")]
+    assert len(ratio_rows) == 2                      # the speed table's row and the ratio table's
+    by = {(r["envs"], r["mode"]): r["steps_per_s"] for r in rows}
+    assert f"{by[(3, 'rollout')] / by[(3, 'policy')]:.2f}" in ratio_rows[1]
+    assert json.loads((tmp_path / "speed.json").read_text())[0]["steps"] == 4

@@ -8,7 +8,13 @@ Modes:
   * ``rollout``: the paper's 512x512 MLP policy in the loop, no gradients;
   * ``simple``: BPTT with surrogate gradients: rollout + backward pass of the mean return;
   * ``lagged``: the same with the lagged simple model (rate loop and rotor lag) backward;
-  * ``full``: BPTT with autodiff through every 1 ms step of the full model.
+  * ``full``: BPTT with autodiff through every 1 ms step of the full model;
+  * ``policy``: the policy alone, 150 forward passes on one batch of observations (no simulator);
+  * ``policy_grad``: the same plus the backward pass of their sum (what BPTT pays for the network).
+
+The two policy modes measure the machine: where both are run, the table gains each cell as a
+ratio to them (``sim`` and ``rollout`` to ``policy``; the BPTT modes to ``policy_grad``), which
+compares across machines and days better than steps per second do.
 
 Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
 the default config, after warm-up runs that trigger ``torch.compile``; the median of
@@ -36,8 +42,11 @@ from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask
 
-MODES = ("sim", "rollout", *DIFFERENTIABLE_MODES)
-GRAD = {"sim": "none", "rollout": "none", **{m: m for m in DIFFERENTIABLE_MODES}}
+POLICY_MODES = ("policy", "policy_grad")
+MODES = ("sim", "rollout", *DIFFERENTIABLE_MODES, *POLICY_MODES)
+GRAD = {"sim": "none", "rollout": "none", "policy": "none", "policy_grad": "none",
+        **{m: m for m in DIFFERENTIABLE_MODES}}
+RATIO_TO = {"sim": "policy", "rollout": "policy", **{m: "policy_grad" for m in DIFFERENTIABLE_MODES}}
 
 
 def machine_description(device: torch.device) -> str:
@@ -115,12 +124,15 @@ def make_rollout(task: HoverTask, policy: MLPPolicy | None, mode: str, steps: in
         obs = task.observe(task.state)
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
         for _ in range(steps):
+            if mode in POLICY_MODES:           # the network alone, on the same observations
+                ret = ret + policy(obs).sum(-1)
+                continue
             out = task.step(hover if policy is None else policy(obs))
             ret = ret + out.reward
             obs = out.obs
         if memory is not None:
             memory.mark()
-        if mode in DIFFERENTIABLE_MODES:
+        if mode in DIFFERENTIABLE_MODES or mode == "policy_grad":
             (-ret.mean()).backward()
             for p in params:
                 p.grad = None
@@ -137,7 +149,7 @@ def run_cell(envs: int, mode: str, device: torch.device, dtype: torch.dtype, ste
     if mode != "sim":
         policy = MLPPolicy(task.obs_dim, hidden, task.u_hover).to(device=device, dtype=dtype)
     rollout = make_rollout(task, policy, mode, steps)
-    ctx = torch.no_grad() if mode in ("sim", "rollout") else torch.enable_grad()
+    ctx = torch.no_grad() if mode in ("sim", "rollout", "policy") else torch.enable_grad()
     with ctx:
         t0 = time.perf_counter()
         rollout()                     # compile + warm-up
@@ -176,6 +188,25 @@ def markdown_table(rows: list[dict], envs: list[int], modes: list[str], machine:
                 cells += [r["error"], "—"]
             else:
                 cells += [f"{r['steps_per_s']:,.0f}", f"{r['peak_mem_mb']:,.1f}"]
+        lines.append(f"| {n:,} | " + " | ".join(cells) + " |")
+    ratios = ratio_table(rows, envs, modes)
+    return "\n".join(lines) + ("" if ratios is None else "\n\n" + ratios)
+
+
+def ratio_table(rows: list[dict], envs: list[int], modes: list[str]) -> str | None:
+    """Each cell's steps per second over the policy mode's at the same size (``RATIO_TO``), or
+    ``None`` when no policy mode ran."""
+    by = {(r["envs"], r["mode"]): r.get("steps_per_s") for r in rows}
+    cols = [m for m in modes if m in RATIO_TO and RATIO_TO[m] in modes]
+    if not cols:
+        return None
+    lines = ["Ratio to the policy alone (sim, rollout: to `policy`; BPTT modes: to `policy_grad`):", "",
+             "| envs | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for n in envs:
+        cells = []
+        for m in cols:
+            a, b = by.get((n, m)), by.get((n, RATIO_TO[m]))
+            cells.append("—" if not a or not b else f"{a / b:.2f}")
         lines.append(f"| {n:,} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
