@@ -30,6 +30,7 @@ from quadtorch.evaluation.video import tensorboard_video, trajectory_video
 from quadtorch.policies import MLPPolicy, export_policy
 from quadtorch.policies.deploy import FORMATS, export_all, load_exported
 from quadtorch.tasks import task_names
+from quadtorch.tasks.noise import STATE_KEYS
 from quadtorch.utils.checkpoint import load_checkpoint, remove_stray_tmp, save_checkpoint
 
 CURVE_COLUMNS = ("phase", "iteration", "env_steps", "wall_time_s", "eval_return", "success_rate")
@@ -176,8 +177,15 @@ def build_algorithm(cfg: DictConfig, task, policy):
 def teacher_config(cfg: DictConfig) -> DictConfig:
     """The configuration of a feature run's privileged teacher: the run's own (vehicle, task, camera,
     evaluation, seed, device, and the feature task's command delay) with ``teacher.config`` merged
-    on top (a state observation, its network, learning rate, gradient mode and budget)."""
+    on top (a state observation, its network, learning rate, gradient mode and budget). The
+    teacher trains on the true state: the run's observation noise is the student's (the teacher
+    labels DAgger's states from the truth), while the vehicle's perturbations (randomisation,
+    wind) stay, as the student flies them."""
     t = OmegaConf.merge(cfg, cfg.teacher.config)
+    if "noise" in t.task:
+        for key in STATE_KEYS:
+            if key in t.task.noise and key not in OmegaConf.select(cfg, "teacher.config.task.noise", default={}):
+                t.task.noise[key] = 0.0
     t.teacher.enabled = False
     t.pretrain.enabled = False
     t.resume = None

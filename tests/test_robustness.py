@@ -107,3 +107,16 @@ def test_compare_figure_draws_every_policy():
     rows = [{"perturbation": "wind", "level": x, "success_rate": 1 - x, "return": -5.0} for x in (0.0, 0.2)]
     fig = compare_figure({"a": rows, "b": rows[:1]})
     assert len(fig.axes[0].lines) == 2
+
+
+def test_a_feature_runs_teacher_trains_on_the_true_state():
+    """The teacher labels the student's states from the truth: the run's observation noise is not
+    its own (unless teacher.config sets it), the vehicle's perturbations are."""
+    from quadtorch.training import teacher_config
+
+    t = teacher_config(load_config(["algo=bptt", "obs=features", "realism=robust"]))
+    assert (t.task.noise.position, t.task.noise.attitude, t.task.noise.velocity) == (0.0, 0.0, 0.0)
+    assert t.task.wind.force_std == 0.1 and list(t.task.randomization.mass_scale) == [0.8, 1.2]
+    own = teacher_config(load_config(["algo=bptt", "obs=features", "realism=robust",
+                                      "+teacher.config.task.noise.velocity=0.05"]))
+    assert own.task.noise.velocity == 0.05 and own.task.noise.position == 0.0
