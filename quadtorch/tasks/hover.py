@@ -16,8 +16,7 @@ import torch
 from torch import Tensor
 
 from quadtorch.dynamics import QuadrotorDynamics, QuadrotorParams, QuadState, delay_schedule
-from quadtorch.dynamics.model import split_commands
-from quadtorch.dynamics.model import check_grad_mode
+from quadtorch.dynamics.model import check_grad_mode, split_commands
 from quadtorch.dynamics.params import rate_loop_spectral_radius
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.sensors import DoubleSphereCamera
