@@ -83,3 +83,27 @@ def test_bad_noise_settings_name_the_key(change, key):
     with pytest.raises(ConfigError) as e:
         make_task(num_envs=2, task_overrides={"noise": change})
     assert e.value.key == key
+
+
+def test_the_feature_gate_holds_lost_and_jumping_readings():
+    n = 2000
+    gate = {"hold": True, "max_jump": 0.3}
+    noise = {"dropout": 0.2, "dropout_value": -1.0, "outlier": 0.2}
+    task = make_task(num_envs=n, obs="features", task_overrides={"noise": noise, "feature_gate": gate})
+    s0 = task.initial_state(torch.Generator().manual_seed(1))
+    s1, _ = task.transition(s0, task.u_hover.expand(n, 4).clone(), torch.Generator().manual_seed(2), auto_reset=False)
+    # the same step without the gate: what the detector measured
+    raw = make_task(num_envs=n, obs="features", task_overrides={"noise": noise})
+    m1, _ = raw.transition(s0, raw.u_hover.expand(n, 4).clone(), torch.Generator().manual_seed(2), auto_reset=False)
+    new, prev, gated = m1.features[:, 0], m1.features[:, 1], s1.features[:, 0]
+    bad = (new == -1.0).all(-1) | ((new - prev).abs().amax(-1) > 0.3)
+    assert 0.2 < bad.float().mean() < 0.45                       # every loss, most outliers
+    assert torch.equal(gated[bad], prev[bad]) and torch.equal(gated[~bad], new[~bad])
+    assert not (gated == -1.0).all(-1).any()                     # no lost reading reaches the policy
+    assert torch.equal(s1.features[:, 1:], m1.features[:, 1:])
+    with pytest.raises(ConfigError, match="task.feature_gate.hold"):
+        make_task(num_envs=2, obs="features", task_overrides={"feature_gate": {"hold": "yes"}})
+    with pytest.raises(ConfigError, match="task.feature_gate.max_jump"):
+        make_task(num_envs=2, obs="features", task_overrides={"feature_gate": {"hold": True, "max_jump": -1.0}})
+    with pytest.raises(ConfigError, match="task.feature_gate.hold"):
+        make_task(num_envs=2, obs="features", task_overrides={"feature_gate": gate, "feature_frames": 1})

@@ -23,3 +23,6 @@ task:
   wind:
     force_std: 0.1       # N
     gust_std: 0.1        # N
+  feature_gate:          # feature policies: lost and implausible readings keep their previous value
+    hold: true           # (what the onboard detector pipeline must do too, docs/deploy.md)
+    max_jump: 0.3        # normalised units per frame

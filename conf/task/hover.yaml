@@ -23,6 +23,9 @@ noise:                   # observation noise, drawn each step from the step's ge
   dropout: 0.0           # probability per feature and frame that the detector loses it ...
   dropout_value: -1.0    # ... and reports these normalised coordinates instead
   outlier: 0.0           # probability per feature and frame of a wild reading, uniform in the image
+feature_gate:            # what the detector pipeline does with a reading before the policy sees it
+  hold: false            # true: a feature whose new reading is lost (reads noise.dropout_value) keeps its previous one ...
+  max_jump: 0.0          # ... and so does one that moved more than this (normalised units) in one frame (0: no test)
 wind:                    # external force on the vehicle (0: none, the paper's task)
   force_std: 0.0         # N, std per world axis of the episode's constant force
   gust_std: 0.0          # N, stationary std per axis of the gusts (Ornstein-Uhlenbeck)

@@ -20,7 +20,7 @@ from quadtorch.dynamics.model import check_grad_mode, split_commands
 from quadtorch.dynamics.params import rate_loop_spectral_radius
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.sensors import DoubleSphereCamera
-from quadtorch.tasks.noise import ObservationNoise
+from quadtorch.tasks.noise import FeatureGate, ObservationNoise
 from quadtorch.tasks.observation import ObservationEncoder
 from quadtorch.tasks.registry import register_task
 from quadtorch.tasks.reward import HoverReward
@@ -316,6 +316,9 @@ class HoverTask:
             raise ConfigError("task.feature_difference_gain", f"must be positive, got {self.difference_gain}")
         self.noise = ObservationNoise.from_config(task_cfg.get("noise"))
         self.wind = Wind.from_config(task_cfg.get("wind"))
+        self.gate = FeatureGate.from_config(task_cfg.get("feature_gate"))
+        if self.gate.active and obs == "features" and self.n_frames < 2:
+            raise ConfigError("task.feature_gate.hold", "holds a reading from the previous frame: needs task.feature_frames >= 2")
         self._obs_noise_dim = self.noise.state_dim(obs)
         self.encoder = ObservationEncoder(*self.observation_affine(), self.observation_mix())
         self.generator = torch.Generator(device=self.device)
@@ -692,6 +695,8 @@ class HoverTask:
             else:
                 size = (self.camera.width, self.camera.height)
                 frame = self.noise.noisy_frame(nxt.features[:, 0], obs_rand[0], obs_rand[1], size)
+                if self.gate.active:          # the detector pipeline's hold of lost or implausible readings
+                    frame = self.gate.apply(frame, nxt.features[:, 1], self.noise.dropout_value)
                 nxt = nxt._replace(features=torch.cat((frame.unsqueeze(1), nxt.features[:, 1:]), dim=1))
         return nxt, self.observe(nxt), reward, terminated, truncated, quad
 

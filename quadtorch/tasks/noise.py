@@ -14,6 +14,11 @@ The reward, termination and the privileged teacher's observation use the true st
   enters the frame history, so the history holds what the camera measured.
 
 The first observation of an episode (before its first step) is noise-free.
+
+:class:`FeatureGate` (``task.feature_gate``, off by default) is what a detector pipeline does
+with such readings before the policy sees them: a feature whose new reading is lost (it reads
+``dropout_value``) or jumped further than ``max_jump`` from its previous reading keeps the previous
+one. The frame history then holds the gated readings, as the onboard pipeline would hand them on.
 """
 from __future__ import annotations
 
@@ -93,3 +98,36 @@ class ObservationNoise:
         if noise.shape[-1] == 0:
             return p, R, v
         return p + noise[:, 0:3], torch.matmul(R, exp_so3(noise[:, 3:6])), v + noise[:, 6:9]
+
+
+@dataclass(frozen=True)
+class _Jump:
+    max_jump: float = 0.0
+
+
+@dataclass(frozen=True)
+class FeatureGate:
+    hold: bool = False           # gate the readings (false: pass them on, the paper's task)
+    max_jump: float = 0.0        # normalised units per frame; 0: no jump test (only lost readings are held)
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any] | None, prefix: str = "task.feature_gate") -> "FeatureGate":
+        cfg = {} if cfg is None else dict(cfg)
+        for key in cfg:
+            if key not in cls.__dataclass_fields__:
+                raise ConfigError(f"{prefix}.{key}", f"unknown setting; known: {sorted(cls.__dataclass_fields__)}")
+        hold = cfg.pop("hold", False)
+        if not isinstance(hold, bool):
+            raise ConfigError(f"{prefix}.hold", f"must be true or false, got {hold!r}")
+        return cls(hold, read_settings(_Jump, cfg, prefix).max_jump)
+
+    @property
+    def active(self) -> bool:
+        return self.hold
+
+    def apply(self, frame: Tensor, previous: Tensor, dropout_value: float) -> Tensor:
+        """The gated new frame ``[N, M, 2]`` from the measured one and the previous gated frame."""
+        bad = (frame == dropout_value).all(-1)
+        if self.max_jump > 0:
+            bad = bad | ((frame - previous).abs().amax(-1) > self.max_jump)
+        return torch.where(bad.unsqueeze(-1), previous, frame)
