@@ -22,6 +22,7 @@ one. The frame history then holds the gated readings, as the onboard pipeline wo
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -101,11 +102,6 @@ class ObservationNoise:
 
 
 @dataclass(frozen=True)
-class _Jump:
-    max_jump: float = 0.0
-
-
-@dataclass(frozen=True)
 class FeatureGate:
     hold: bool = False           # gate the readings (false: pass them on, the paper's task)
     max_jump: float = 0.0        # normalised units per frame; 0: no jump test (only lost readings are held)
@@ -116,10 +112,12 @@ class FeatureGate:
         for key in cfg:
             if key not in cls.__dataclass_fields__:
                 raise ConfigError(f"{prefix}.{key}", f"unknown setting; known: {sorted(cls.__dataclass_fields__)}")
-        hold = cfg.pop("hold", False)
+        hold, jump = cfg.get("hold", False), cfg.get("max_jump", 0.0)
         if not isinstance(hold, bool):
             raise ConfigError(f"{prefix}.hold", f"must be true or false, got {hold!r}")
-        return cls(hold, read_settings(_Jump, cfg, prefix).max_jump)
+        if isinstance(jump, bool) or not isinstance(jump, (int, float)) or not math.isfinite(jump) or jump < 0:
+            raise ConfigError(f"{prefix}.max_jump", f"must be a finite number >= 0, got {jump!r}")
+        return cls(hold, float(jump))
 
     @property
     def active(self) -> bool:
