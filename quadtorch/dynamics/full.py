@@ -108,16 +108,18 @@ def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_sca
 
 def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: Tensor, n_substeps: int,
                         thrust_scale: Tensor, drag_scale: Tensor, P: QuadrotorParams, dt: float,
-                        external: Tensor | None = None) -> tuple[QuadState, QuadState]:
+                        external: Tensor | None = None, keep_split: bool = True
+                        ) -> tuple[QuadState, QuadState | None]:
     """One control interval of ``n_substeps`` full-model steps whose command changes at a step of
     its own in every environment: steps ``j < split`` ``[N]`` run on ``before`` ``[N, 4]``, the
     rest on ``after`` (a command delay drawn per episode). Returns the state at the end of the
-    interval (attitude re-orthonormalised) and the state each environment had at its split."""
-    mid = state
+    interval (attitude re-orthonormalised) and, with ``keep_split`` (what the surrogate backward
+    needs), the state each environment had at its split (else ``None``)."""
+    mid = state if keep_split else None
     for j in range(n_substeps):
-        at_split = (split == j).unsqueeze(-1)
-        if j:
-            mid = QuadState(*(torch.where(at_split.reshape(-1, *[1] * (a.dim() - 1)), a, b) for a, b in zip(state, mid)))
+        if j and keep_split:
+            at = split == j
+            mid = QuadState(*(torch.where(at.reshape(-1, *[1] * (a.dim() - 1)), a, b) for a, b in zip(state, mid)))
         command = torch.where((split > j).unsqueeze(-1), before, after)
         state = full_substep(state, command, thrust_scale, drag_scale, P, dt, external)
     return state._replace(R=reorthonormalize(state.R)), mid

@@ -69,7 +69,7 @@ class QuadrotorDynamics:
         P = self.params if params is None else params
         if split is not None:
             return full_interval_split(state, commands[:, 0], commands[:, 1], split, self.substeps, thrust_scale,
-                                       drag_scale, P, self.schedule.sim_dt, external)[0]
+                                       drag_scale, P, self.schedule.sim_dt, external, keep_split=False)[0]
         for k, n in enumerate(self.schedule.substeps):
             state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, P, self.schedule.sim_dt,
                                   external)

@@ -132,6 +132,7 @@ def tensorboard_video(writer, tag: str, video: str | Path, step: int, fps: int =
     gif = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=1000.0 * every / src_fps, loop=0)
     h, w, c = frames[0].shape
     image = Summary.Image(height=h, width=w, colorspace=c, encoded_image_string=gif)
+    # the route SummaryWriter.add_video itself takes (its file writer), with the gif made here
     writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
     writer.flush()
     return len(frames)

@@ -24,6 +24,7 @@ from quadtorch.tasks.noise import FeatureGate, ObservationNoise
 from quadtorch.tasks.observation import ObservationEncoder
 from quadtorch.tasks.registry import register_task
 from quadtorch.tasks.reward import HoverReward
+from quadtorch.tasks.settings import read_floats, read_range
 from quadtorch.tasks.vehicle import VehicleRandomization
 from quadtorch.tasks.wind import Wind
 from quadtorch.utils.rotations import euler_zyx_to_matrix
@@ -152,19 +153,6 @@ def merge_states(mask: Tensor, new: TaskState, old: TaskState) -> TaskState:
     return _map_state(pick, new, old)
 
 
-def _floats(cfg: Mapping[str, Any], key: str, length: int, prefix: str = "task") -> list[float]:
-    """``cfg[key]`` as a list of ``length`` finite numbers, else a :class:`ConfigError` naming ``prefix.key``."""
-    try:
-        vals = [float(x) for x in cfg[key]]
-        if any(isinstance(x, bool) for x in cfg[key]) or not all(math.isfinite(v) for v in vals):
-            raise ValueError
-    except (TypeError, KeyError, ValueError):
-        raise ConfigError(f"{prefix}.{key}", f"must be a list of {length} numbers, got {cfg.get(key)!r}") from None
-    if len(vals) != length:
-        raise ConfigError(f"{prefix}.{key}", f"must have {length} entries, got {len(vals)}")
-    return vals
-
-
 @register_task("hover")
 class HoverTask:
     """Batched hover task on the full quadrotor model.
@@ -227,11 +215,8 @@ class HoverTask:
         self.episode_steps = int(task_cfg["episode_steps"])
         self.randomize = bool(task_cfg["randomize"] if randomize is None else randomize)
         rnd = task_cfg["randomization"]
-        self.thrust_range = _floats(rnd, "thrust_scale", 2, "task.randomization")
-        self.drag_range = _floats(rnd, "drag_scale", 2, "task.randomization")
-        for key, (lo, hi) in (("thrust_scale", self.thrust_range), ("drag_scale", self.drag_range)):
-            if not 0 <= lo <= hi:
-                raise ConfigError(f"task.randomization.{key}", f"must be [low, high] with 0 <= low <= high, got {[lo, hi]}")
+        self.thrust_range = read_range(rnd, "thrust_scale", "task.randomization")
+        self.drag_range = read_range(rnd, "drag_scale", "task.randomization")
         vehicle = VehicleRandomization.from_config(rnd, self.sim_dt)
         self.vehicle_rand = vehicle if self.randomize else VehicleRandomization()
         heaviest = self.params.mass * self.params.gravity * self.vehicle_rand.mass_scale[1]
@@ -245,11 +230,11 @@ class HoverTask:
         if self.vehicle_rand.delay is not None and self.vehicle_rand.delay[1] >= episode_s:
             raise ConfigError("task.randomization.delay", f"a command delay of {self.vehicle_rand.delay[1]:g} s is "
                                                           f"not shorter than the {episode_s:g} s episode")
-        self.box_low = torch.tensor(_floats(task_cfg, "box_low", 3), **t)
-        self.box_high = torch.tensor(_floats(task_cfg, "box_high", 3), **t)
+        self.box_low = torch.tensor(read_floats(task_cfg, "box_low", 3), **t)
+        self.box_high = torch.tensor(read_floats(task_cfg, "box_high", 3), **t)
         if not bool((self.box_high > self.box_low).all()):
             raise ConfigError("task.box_high", "must exceed task.box_low on every axis")
-        self.goal = torch.tensor(_floats(task_cfg, "goal", 3), **t)
+        self.goal = torch.tensor(read_floats(task_cfg, "goal", 3), **t)
         if not bool(((self.goal > self.box_low) & (self.goal < self.box_high)).all()):
             raise ConfigError("task.goal", "must lie inside the world box")
         init = task_cfg["init"]
@@ -271,10 +256,10 @@ class HoverTask:
         # action bounds [c, wx, wy, wz]
         c_lo, c_hi = self.params.collective_thrust_bounds
         if "rate_limits" in quad_cfg:
-            rates = _floats(quad_cfg, "rate_limits", 3, "quadrotor")
+            rates = read_floats(quad_cfg, "rate_limits", 3, "quadrotor")
             rates_key = "quadrotor.rate_limits"
         else:                                 # configs stored before the limits moved to the vehicle
-            rates = _floats(task_cfg["action"], "rate_limits", 3, "task.action")
+            rates = read_floats(task_cfg["action"], "rate_limits", 3, "task.action")
             rates_key = "task.action.rate_limits"
         if any(r <= 0 for r in rates):
             raise ConfigError(rates_key, f"must be positive, got {rates}")
@@ -285,9 +270,9 @@ class HoverTask:
         self.n_actions_obs = _number(task_cfg, "action_history", integer=True, strict=False)
         self._substeps = self.dynamics.substeps
         self._delay_steps = round(self.delay / self.sim_dt)
-        longest = self.vehicle_rand.max_delay_steps(self._delay_steps, self.sim_dt) // self._substeps + 2
-        self.history = max(self.schedule.history, self.n_actions_obs, 1,
-                           longest if self.vehicle_rand.delay is not None else 1)
+        # a drawn delay of n intervals and a remainder needs the commands issued n and n + 1 steps back
+        drawn = 1 if self.vehicle_rand.delay is None else self.vehicle_rand.delay_steps(self.sim_dt)[1] // self._substeps + 2
+        self.history = max(self.schedule.history, self.n_actions_obs, 1, drawn)
 
         feats = task_cfg["features"]
         self.feature_points = torch.tensor([[float(x), float(y), 0.0] for x, y in feats], **t)

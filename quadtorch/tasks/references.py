@@ -15,7 +15,8 @@ import torch
 from torch import Tensor
 
 from quadtorch.errors import ConfigError
-from quadtorch.tasks.hover import _floats, _number
+from quadtorch.tasks.hover import _number
+from quadtorch.tasks.settings import read_floats
 
 
 P = "task.reference"      # the config prefix of every key read here
@@ -48,7 +49,7 @@ class _Periodic(Reference):
     ref_dim = 1
 
     def __init__(self, cfg: Mapping[str, Any], device: torch.device, dtype: torch.dtype):
-        self.center = torch.tensor(_floats(cfg, "center", 3, P), device=device, dtype=dtype)
+        self.center = torch.tensor(read_floats(cfg, "center", 3, P), device=device, dtype=dtype)
         self.speed = _number(cfg, "speed", P)
         self.random_phase = bool(cfg.get("random_phase", True))
 
@@ -76,7 +77,7 @@ class Figure8(_Periodic):
 
     def __init__(self, cfg: Mapping[str, Any], device: torch.device, dtype: torch.dtype):
         super().__init__(cfg, device, dtype)
-        sx, sy = _floats(cfg, "size", 2, P)
+        sx, sy = read_floats(cfg, "size", 2, P)
         if not (sx > 0 and sy > 0):
             raise ConfigError(f"{P}.size", f"must be positive, got {[sx, sy]}")
         self.a, self.b = sx / 2.0, sy
@@ -110,8 +111,8 @@ class Waypoints(Reference):
 
     def __init__(self, cfg: Mapping[str, Any], device: torch.device, dtype: torch.dtype):
         self.count = _number(cfg, "count", P, integer=True, minimum=2, strict=False)
-        self.low = torch.tensor(_floats(cfg, "low", 3, P), device=device, dtype=dtype)
-        self.high = torch.tensor(_floats(cfg, "high", 3, P), device=device, dtype=dtype)
+        self.low = torch.tensor(read_floats(cfg, "low", 3, P), device=device, dtype=dtype)
+        self.high = torch.tensor(read_floats(cfg, "high", 3, P), device=device, dtype=dtype)
         if not bool((self.high >= self.low).all()):
             raise ConfigError(f"{P}.high", "must be at least task.reference.low on every axis")
         self.speed = _number(cfg, "speed", P)

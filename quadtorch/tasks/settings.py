@@ -1,4 +1,5 @@
-"""Reading a block of numeric settings (``task.noise``, ``task.wind``) into a frozen dataclass."""
+"""Reading numeric settings: a block (``task.noise``, ``task.wind``) into a frozen dataclass, a list
+of numbers, a ``[low, high]`` range."""
 from __future__ import annotations
 
 import math
@@ -26,3 +27,24 @@ def read_settings(cls, cfg: Mapping[str, Any] | None, prefix: str, signed: tuple
             raise ConfigError(f"{prefix}.{key}", f"must be >= 0, got {v!r}")
         values[key] = float(v)
     return cls(**values)
+
+
+def read_floats(cfg: Mapping[str, Any], key: str, length: int, prefix: str = "task") -> list[float]:
+    """``cfg[key]`` as a list of ``length`` finite numbers, else a :class:`ConfigError` naming ``prefix.key``."""
+    try:
+        vals = [float(x) for x in cfg[key]]
+        if any(isinstance(x, bool) for x in cfg[key]) or not all(math.isfinite(v) for v in vals):
+            raise ValueError
+    except (TypeError, KeyError, ValueError):
+        raise ConfigError(f"{prefix}.{key}", f"must be a list of {length} numbers, got {cfg.get(key)!r}") from None
+    if len(vals) != length:
+        raise ConfigError(f"{prefix}.{key}", f"must have {length} entries, got {len(vals)}")
+    return vals
+
+
+def read_range(cfg: Mapping[str, Any], key: str, prefix: str) -> tuple[float, float]:
+    """``cfg[key]`` as ``(low, high)`` with ``0 <= low <= high``, else a :class:`ConfigError` naming ``prefix.key``."""
+    lo, hi = read_floats(cfg, key, 2, prefix)
+    if not 0 <= lo <= hi:
+        raise ConfigError(f"{prefix}.{key}", f"must be [low, high] with 0 <= low <= high, got {[lo, hi]}")
+    return lo, hi

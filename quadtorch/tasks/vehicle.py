@@ -17,7 +17,6 @@ delay in integration steps; ``[N, 0]`` when off).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -26,26 +25,11 @@ from torch import Tensor
 
 from quadtorch.dynamics import QuadrotorParams
 from quadtorch.errors import ConfigError
+from quadtorch.tasks.settings import read_range
 
 SCALE_KEYS = ("mass_scale", "inertia_scale", "motor_time_constant_scale", "rate_gain_scale")
 _WIDTHS = (1, 3, 1, 3)          # columns of each scale in TaskState.vehicle
 DIM = sum(_WIDTHS) + 1          # + the delay in integration steps
-
-
-def _range(cfg: Mapping[str, Any], key: str, prefix: str, default: tuple[float, float] | None
-           ) -> tuple[float, float] | None:
-    v = cfg.get(key, default)
-    if v is None:
-        return None
-    try:
-        lo, hi = (float(x) for x in v)
-        if any(isinstance(x, bool) for x in v) or not (math.isfinite(lo) and math.isfinite(hi)):
-            raise ValueError
-    except (TypeError, ValueError):
-        raise ConfigError(f"{prefix}.{key}", f"must be [low, high], got {v!r}") from None
-    if not 0 <= lo <= hi:
-        raise ConfigError(f"{prefix}.{key}", f"must be [low, high] with 0 <= low <= high, got {[lo, hi]}")
-    return lo, hi
 
 
 @dataclass(frozen=True)
@@ -61,11 +45,11 @@ class VehicleRandomization:
                     prefix: str = "task.randomization") -> "VehicleRandomization":
         """The ranges of ``task.randomization`` (missing keys: off, as in configs stored before them)."""
         cfg = {} if cfg is None else cfg
-        vals = {key: _range(cfg, key, prefix, (1.0, 1.0)) for key in SCALE_KEYS}
+        vals = {key: read_range(cfg, key, prefix) if key in cfg else (1.0, 1.0) for key in SCALE_KEYS}
         for key in SCALE_KEYS:
             if vals[key][0] <= 0:
                 raise ConfigError(f"{prefix}.{key}", f"scales must be positive, got {list(vals[key])}")
-        delay = _range(cfg, "delay", prefix, None)
+        delay = None if cfg.get("delay") is None else read_range(cfg, "delay", prefix)
         if delay is not None:
             for s in delay:
                 if abs(s / sim_dt - round(s / sim_dt)) > 1e-6:
@@ -114,6 +98,3 @@ class VehicleRandomization:
     def delay_of(vehicle: Tensor) -> Tensor:
         """Each environment's command delay in integration steps ``[N]`` (long)."""
         return vehicle[:, 8].round().long()
-
-    def max_delay_steps(self, nominal_delay_steps: int, sim_dt: float) -> int:
-        return nominal_delay_steps if self.delay is None else self.delay_steps(sim_dt)[1]
