@@ -57,8 +57,21 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError("algo.name", f"must be one of {ALGORITHMS}, got {cfg.algo.name!r}")
     for key in ("num_envs", "iterations"):
         v = cfg[key]
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise ConfigError(key, f"must be a positive integer, got {v!r}")
+        # iterations = 0: the distilled (or pretrained) policy is the result, as is
+        starts_trained = key == "iterations" and (bool(OmegaConf.select(cfg, "teacher.enabled", default=False))
+                                                  or bool(OmegaConf.select(cfg, "pretrain.enabled", default=False)))
+        if not isinstance(v, int) or isinstance(v, bool) or v < (0 if starts_trained else 1):
+            raise ConfigError(key, f"must be a positive integer, got {v!r}"
+                              + (" (0 only after distillation or pretraining)" if key == "iterations" else ""))
+    geo = OmegaConf.select(cfg, "policy.geometry")
+    if geo is not None and bool(geo.get("enabled", False)):
+        if cfg.obs.type != "features":
+            raise ConfigError("policy.geometry.enabled", "the geometric pose layer reads feature observations (obs=features)")
+        if cfg.algo.name != "bptt":
+            raise ConfigError("policy.geometry.enabled", "only the BPTT trainer's policy takes the geometric pose layer")
+        for key in ("enabled", "detach"):
+            if not isinstance(geo.get(key), bool):
+                raise ConfigError(f"policy.geometry.{key}", f"must be true or false, got {geo.get(key)!r}")
     if not isinstance(cfg.seed, int):
         raise ConfigError("seed", f"must be an integer, got {cfg.seed!r}")
     if cfg.obs.type not in ("state", "features"):
@@ -162,8 +175,14 @@ def check_number_types(cfg: DictConfig) -> None:
 
 
 def build_policy(cfg: DictConfig, task) -> MLPPolicy:
+    inputs, extra = None, 0
+    geo = OmegaConf.select(cfg, "policy.geometry")
+    if geo is not None and bool(geo.enabled):
+        from quadtorch.policies.geometry import EXTRA_INPUTS, FeaturePoseInputs
+        inputs = FeaturePoseInputs.from_task(task, float(geo.max_residual), bool(geo.detach), int(geo.frames))
+        extra = EXTRA_INPUTS
     return MLPPolicy(task.obs_dim, list(cfg.policy.hidden), task.u_hover, cfg.policy.activation,
-                     float(cfg.policy.out_init_scale)).to(device=task.device, dtype=task.dtype)
+                     float(cfg.policy.out_init_scale), inputs, extra).to(device=task.device, dtype=task.dtype)
 
 
 def build_algorithm(cfg: DictConfig, task, policy):
@@ -513,7 +532,8 @@ class Run:
                 self._distill()
         algo = build_algorithm(cfg, self.task, self.policy)
         t0 = time.perf_counter()
-        algo.warmup()
+        if int(cfg.iterations) > 0:
+            algo.warmup()
         compile_time = time.perf_counter() - t0
         if resume is not None:
             algo.load_state_dict(resume["algorithm"])

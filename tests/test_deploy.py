@@ -151,3 +151,45 @@ def test_onboard_controller_issues_the_simulator_loops_commands(tmp_path, obs):
             torch.testing.assert_close(ctrl.last_observation[:k], raw[i, :k], atol=0, rtol=0)
             torch.testing.assert_close(ctrl.last_observation[k:], raw[i, k:], atol=1e-6, rtol=1e-6)
             torch.testing.assert_close(command, u[i], atol=1e-5, rtol=1e-6)
+
+
+def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path):
+    """A feature policy with the geometric pose layer in front (policy.geometry): .pt2, ONNX and the
+    C header (the layer in double precision C) against the TorchScript policy, on the task's own
+    observations (the layer's fits hold) and on perturbed ones (its flag drops)."""
+    from quadtorch.policies.geometry import EXTRA_INPUTS, FeaturePoseInputs
+    task = make_task(500, obs="features", randomize=True)
+    torch.manual_seed(0)
+    policy = MLPPolicy(task.obs_dim, [64, 48], task.u_hover, "relu", out_init_scale=0.5,
+                       inputs=FeaturePoseInputs.from_task(task), extra_inputs=EXTRA_INPUTS)
+    state = task.initial_state(task.generator, init="throw")
+    hover = task.u_hover.expand(task.num_envs, 4)
+    for _ in range(3):
+        state, _ = task.transition(state, hover, task.generator, auto_reset=False)
+    raw = task.raw_observation(state).float()
+    g = torch.Generator().manual_seed(1)
+    x = torch.cat((raw, raw[:100] + 0.05 * torch.randn(100, raw.shape[1], generator=g)))
+    module = load_exported(export_policy(policy, task, str(tmp_path / "policy.pt")))
+    out = export_all(module, tmp_path)
+    with torch.no_grad():
+        want = module(x)
+        flags = policy.inputs(task.encoder(x))[:, -1]
+    assert 0.5 < flags.mean() < 1.0               # both branches of the layer are exercised
+    span = (module.action_high - module.action_low)
+    torch.testing.assert_close(torch.export.load(out["pt2"]).module()(x), want, atol=1e-5, rtol=0)
+    ort = pytest.importorskip("onnxruntime")
+    got = ort.InferenceSession(out["onnx"]).run(None, {"obs": x.numpy()})[0]
+    np.testing.assert_allclose(got, want.numpy(), atol=1e-5, rtol=0)
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler on this machine")
+    (tmp_path / "main.c").write_text(MAIN_C)
+    exe = tmp_path / "policy_c"
+    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror", "-o", str(exe),
+                    str(tmp_path / "main.c"), "-I", str(tmp_path), "-lm"], check=True, capture_output=True)
+    x.numpy().astype(np.float32).tofile(tmp_path / "obs.bin")
+    subprocess.run([str(exe), str(tmp_path / "obs.bin"), str(tmp_path / "act.bin")], check=True)
+    got_c = torch.from_numpy(np.fromfile(tmp_path / "act.bin", dtype=np.float32).reshape(-1, 4))
+    # the header reads the raw frames directly (the torch layer recovers them from the encoded
+    # observation, float32 rounding): within 1e-4 of each command's range
+    assert ((got_c - want).abs() <= 1e-4 * span).all(), (got_c - want).abs().max(0)

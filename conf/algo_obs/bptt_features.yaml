@@ -3,18 +3,25 @@
 #   1. teacher: state-based BPTT on the same vehicle, task and command delay (privileged: it sees
 #      position, attitude and velocity), its own run in <run dir>/teacher/;
 #   2. distill: DAgger of the teacher into the feature policy, which sees only the 82 feature
-#      values (5 frames of 7 features, last 3 actions);
-#   3. BPTT on features from the distilled policy (`iterations` below).
+#      values (5 frames of 7 features, last 3 actions) through a fixed geometric input layer
+#      (policy.geometry: the pose and velocity the features imply, quadtorch/policies/geometry.py);
+#   3. BPTT on features from the distilled policy (`iterations` below; 0: the distilled policy is
+#      the result; with the geometric layer, BPTT on features lowered the return, docs/results.md).
 # Training episodes come from a mix of the default and the throw distributions (task.init_mix).
 # DAgger and BPTT fly episodes longer than the 3 s evaluation (DAgger 10 s, BPTT 6 s in 3 s
 # windows): on 3 s episodes the student only ever learns the approach, and it then drifts around
 # the goal at hover (docs/results.md).
 num_envs: 100
-iterations: 100
+iterations: 0
 policy:
   hidden: [256, 256]
   activation: relu
   out_init_scale: 0.01
+  geometry:                 # fixed input layer: pose and velocity from the features (no parameters)
+    enabled: true
+    max_residual: 0.02      # rad: a frame whose fitted pose misses a bearing by more is not trusted (flag 0)
+    frames: 3               # newest frames solved for the pose (velocity by a backward difference)
+    detach: true            # BPTT's gradient does not flow back through the layer
 algo:
   lr: 3.0e-4
   grad: lagged
@@ -42,6 +49,8 @@ teacher:
       hidden: [512, 512]
       activation: relu
       out_init_scale: 0.01
+      geometry:
+        enabled: false
     algo:
       lr: 1.0e-2
       grad: lagged

@@ -20,8 +20,10 @@ def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key
         return lambda i: 1.0
     if schedule != "cosine":
         raise ConfigError(key, f"must be 'cosine' or 'constant', got {schedule!r}")
-    if decay_iterations < 1:
-        raise ConfigError("algo.lr_decay_iterations", f"must be positive, got {decay_iterations}")
+    if decay_iterations < 0:
+        raise ConfigError("algo.lr_decay_iterations", f"must be non-negative, got {decay_iterations}")
+    if decay_iterations == 0:            # iterations = 0 (a distilled policy as it is): nothing to decay over
+        return lambda i: 1.0
 
     def cosine(i: int) -> float:
         x = min(i, decay_iterations) / decay_iterations

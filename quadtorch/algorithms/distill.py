@@ -127,6 +127,10 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
     if max_fit_pairs is not None and max_fit_pairs < 1:
         raise ConfigError("distill.max_fit_pairs", f"must be positive or null, got {max_fit_pairs}")
     g = generator if generator is not None else torch.Generator(device=task.device).manual_seed(0)
+    # A fixed input layer (no parameters: the features' geometric pose layer) is applied once as
+    # the pairs are collected; the fit then passes them through the learned layers only.
+    inputs = getattr(student, "inputs", None)
+    model = getattr(student, "body", student)
     params = list(student.parameters())
     aux = None
     if state_weight > 0:
@@ -144,6 +148,9 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
         by_teacher = True if r == 0 else (beta ** r if beta > 0 else False)
         Xn, Yn, *Sn = collect_labelled(task, student, teacher, by_teacher, generator=g, with_state=aux is not None)
         Yn = task.scale_actions(Yn)
+        if inputs is not None:
+            with torch.no_grad():
+                Xn = torch.cat([inputs(x) for x in Xn.split(65536)])
         if aux is not None:                    # targets: scaled actions, then the state labels
             Yn = torch.cat((Yn, Sn[0]), dim=-1)
         X = Xn if X is None else torch.cat((X, Xn))
@@ -153,10 +160,10 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
         for _ in range(epochs):
             if max_fit_pairs is not None and X.shape[0] > max_fit_pairs:
                 idx = torch.randperm(X.shape[0], generator=g, device=X.device)[:max_fit_pairs]
-                *_, last = fit_epochs(partial(_loss, task, student, aux, state_weight), opt, X[idx], Y[idx], 1,
+                *_, last = fit_epochs(partial(_loss, task, model, aux, state_weight), opt, X[idx], Y[idx], 1,
                                       batch_size, g)
             else:
-                *_, last = fit_epochs(partial(_loss, task, student, aux, state_weight), opt, X, Y, 1, batch_size, g)
+                *_, last = fit_epochs(partial(_loss, task, model, aux, state_weight), opt, X, Y, 1, batch_size, g)
         student.eval()
         rec = DaggerRound(r, X.shape[0], last, time.perf_counter() - t0, env_steps=Xn.shape[0])
         if evaluate is not None:
@@ -171,11 +178,12 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
     return history
 
 
-def _loss(task: HoverTask, student: nn.Module, aux: nn.Module | None, state_weight: float, x: Tensor, y: Tensor
+def _loss(task: HoverTask, model: nn.Module, aux: nn.Module | None, state_weight: float, x: Tensor, y: Tensor
           ) -> Tensor:
-    """Mean squared error of the scaled actions (+ ``state_weight`` x that of the auxiliary state head)."""
+    """Mean squared error of the scaled actions (+ ``state_weight`` x that of the auxiliary state head);
+    ``model``: the student, or the learned layers of an MLP behind its fixed input layer."""
     if aux is None:
-        return ((task.scale_actions(student(x)) - y) ** 2).mean()
-    h = student.trunk(x)
-    action = ((task.scale_actions(student.head(h)) - y[:, :4]) ** 2).mean()
+        return ((task.scale_actions(model(x)) - y) ** 2).mean()
+    h = model[:-1](x)
+    action = ((task.scale_actions(model[-1](h)) - y[:, :4]) ** 2).mean()
     return action + state_weight * ((aux(h) - y[:, 4:]) ** 2).mean()

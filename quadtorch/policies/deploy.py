@@ -57,6 +57,8 @@ def _layers(module: nn.Module) -> list[tuple[Tensor, Tensor, str | None]]:
     out: list[tuple[Tensor, Tensor, str | None]] = []
     for m in net.children():
         original = getattr(m, "original_name", type(m).__name__)
+        if original == "FeaturePoseInputs" and not out:     # the fixed input layer: see input_layer()
+            continue
         if original == "Linear":
             out.append((m.weight.detach().double(), m.bias.detach().double(), None))
         elif out and out[-1][2] is None and original in {"ReLU", "Tanh", "ELU"}:
@@ -74,6 +76,158 @@ def _layers(module: nn.Module) -> list[tuple[Tensor, Tensor, str | None]]:
     return out
 
 
+def _c_geometry(g: nn.Module) -> str:
+    """C99 source of :class:`~quadtorch.policies.geometry.FeaturePoseInputs` on the raw observation
+    (double precision inside, as the layer computes): ``quadtorch_geometry(obs, out[16])``."""
+    pts = g.points.detach().double()
+    m, k = int(g.n_points), int(g.frames_used)
+    lit = lambda v: f"{float(v):.17g}"
+    rows = lambda x: "{" + ", ".join("{" + ", ".join(lit(v) for v in r) + "}" for r in x.tolist()) + "}"
+    vec = lambda x: "{" + ", ".join(lit(v) for v in x.tolist()) + "}"
+    alpha = float(g.alpha)
+    clamp_r2 = (f"    if (r2 > {lit((1.0 - 1e-6) / (2.0 * alpha - 1.0))}) r2 = {lit((1.0 - 1e-6) / (2.0 * alpha - 1.0))};\n"
+                if alpha > 0.5 else "")
+    return f"""#define QUADTORCH_GEO_POINTS {m}
+static const double quadtorch_geo_points[{m}][3] = {rows(pts)};
+static const double quadtorch_geo_R_cb[3][3] = {rows(g.R_cam_body.detach().double())};
+static const double quadtorch_geo_p_scale[3] = {vec(g.p_scale.detach().double())};
+static const double quadtorch_geo_p_offset[3] = {vec(g.p_offset.detach().double())};
+
+static double quadtorch_geo_norm3(const double v[3]) {{ return sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]); }}
+
+/* Pose (p, R body -> world) of one frame [x0, y0, x1, y1, ...] (normalised image coordinates) and
+ * the largest bearing residual of the fit: unprojection, direct linear transform of the homography
+ * (smallest eigenvector by repeated squaring), Gram-Schmidt, as quadtorch.sensors.pose. */
+static double quadtorch_geo_pose(const float *frame, double p[3], double R[3][3])
+{{
+    double b[{m}][3], S[9][9] = {{{{0.0}}}}, B[9][9], T[9][9], h[9];
+    for (int i = 0; i < {m}; ++i) {{
+        double mx = (((double)frame[2 * i] + 1.0) * {lit(g.width / 2.0)} - {lit(g.cx)}) / {lit(g.fx)};
+        double my = (((double)frame[2 * i + 1] + 1.0) * {lit(g.height / 2.0)} - {lit(g.cy)}) / {lit(g.fy)};
+        double r2 = mx * mx + my * my;
+{clamp_r2}        double q = 1.0 - {lit(2.0 * alpha - 1.0)} * r2;
+        double mz = (1.0 - {lit(alpha * alpha)} * r2) / ({lit(alpha)} * sqrt(q > 1e-9 ? q : 1e-9) + {lit(1.0 - alpha)});
+        double w = mz * mz + {lit(1.0 - g.xi * g.xi)} * r2;
+        double kk = (mz * {lit(g.xi)} + sqrt(w > 1e-9 ? w : 1e-9)) / (mz * mz + r2);
+        double X[3] = {{kk * mx, kk * my, kk * mz - {lit(g.xi)}}};
+        double nX = quadtorch_geo_norm3(X);
+        if (nX < 1e-9) nX = 1e-9;
+        for (int c = 0; c < 3; ++c) b[i][c] = X[c] / nX;
+        double x = quadtorch_geo_points[i][0], y = quadtorch_geo_points[i][1];
+        double r[2][9] = {{{{0.0, 0.0, 0.0, -b[i][2] * x, -b[i][2] * y, -b[i][2], b[i][1] * x, b[i][1] * y, b[i][1]}},
+                          {{b[i][2] * x, b[i][2] * y, b[i][2], 0.0, 0.0, 0.0, -b[i][0] * x, -b[i][0] * y, -b[i][0]}}}};
+        for (int e = 0; e < 2; ++e)
+            for (int u = 0; u < 9; ++u)
+                for (int v = 0; v < 9; ++v) S[u][v] += r[e][u] * r[e][v];
+    }}
+    double tr = 0.0;
+    for (int u = 0; u < 9; ++u) tr += S[u][u];
+    for (int u = 0; u < 9; ++u)
+        for (int v = 0; v < 9; ++v) B[u][v] = (u == v ? tr : 0.0) - S[u][v];
+    for (int it = 0; it < {int(g.squarings)}; ++it) {{
+        double t2 = 0.0;
+        for (int u = 0; u < 9; ++u)
+            for (int v = 0; v < 9; ++v) {{
+                double acc = 0.0;
+                for (int w = 0; w < 9; ++w) acc += B[u][w] * B[w][v];
+                T[u][v] = acc;
+            }}
+        for (int u = 0; u < 9; ++u) t2 += T[u][u];
+        if (t2 < 1e-30) t2 = 1e-30;
+        for (int u = 0; u < 9; ++u)
+            for (int v = 0; v < 9; ++v) B[u][v] = T[u][v] / t2;
+    }}
+    int col = 0;
+    for (int u = 1; u < 9; ++u) if (B[u][u] > B[col][col]) col = u;
+    double nh = 0.0;
+    for (int u = 0; u < 9; ++u) {{ h[u] = B[u][col]; nh += h[u] * h[u]; }}
+    nh = sqrt(nh);
+    if (nh < 1e-30) nh = 1e-30;
+    for (int u = 0; u < 9; ++u) h[u] /= nh;
+    double h1[3] = {{h[0], h[3], h[6]}}, h2[3] = {{h[1], h[4], h[7]}}, h3[3] = {{h[2], h[5], h[8]}};
+    double s = 0.5 * (quadtorch_geo_norm3(h1) + quadtorch_geo_norm3(h2)), dot = 0.0;
+    for (int i = 0; i < {m}; ++i)
+        for (int c = 0; c < 3; ++c)
+            dot += (h1[c] * quadtorch_geo_points[i][0] + h2[c] * quadtorch_geo_points[i][1] + h3[c]) * b[i][c];
+    double sign = dot >= 0.0 ? 1.0 : -1.0;
+    s = (s > 1e-30 ? s : 1e-30) * sign;
+    double e1[3], e2[3], e3[3], t[3], n1, n2, d12 = 0.0;
+    for (int c = 0; c < 3; ++c) {{ e1[c] = h1[c] / s; e2[c] = h2[c] / s; t[c] = h3[c] / s; }}
+    n1 = quadtorch_geo_norm3(e1);
+    if (n1 < 1e-30) n1 = 1e-30;
+    for (int c = 0; c < 3; ++c) e1[c] /= n1;
+    for (int c = 0; c < 3; ++c) d12 += e2[c] * e1[c];
+    for (int c = 0; c < 3; ++c) e2[c] -= d12 * e1[c];
+    n2 = quadtorch_geo_norm3(e2);
+    if (n2 < 1e-30) n2 = 1e-30;
+    for (int c = 0; c < 3; ++c) e2[c] /= n2;
+    e3[0] = e1[1] * e2[2] - e1[2] * e2[1];
+    e3[1] = e1[2] * e2[0] - e1[0] * e2[2];
+    e3[2] = e1[0] * e2[1] - e1[1] * e2[0];
+    double M[3][3];    /* world -> camera, columns e1 e2 e3 */
+    for (int r = 0; r < 3; ++r) {{ M[r][0] = e1[r]; M[r][1] = e2[r]; M[r][2] = e3[r]; }}
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) {{
+            double acc = 0.0;
+            for (int w = 0; w < 3; ++w) acc += M[w][r] * quadtorch_geo_R_cb[w][c];
+            R[r][c] = acc;
+        }}
+    for (int r = 0; r < 3; ++r) p[r] = -(M[0][r] * t[0] + M[1][r] * t[1] + M[2][r] * t[2]);
+    double worst = 0.0;
+    for (int i = 0; i < {m}; ++i) {{
+        double d[3], X[3];
+        for (int c = 0; c < 3; ++c) d[c] = quadtorch_geo_points[i][c] - p[c];
+        for (int r = 0; r < 3; ++r) X[r] = M[r][0] * d[0] + M[r][1] * d[1] + M[r][2] * d[2];
+        double nX = quadtorch_geo_norm3(X);
+        if (nX < 1e-12) nX = 1e-12;
+        double e[3] = {{X[0] / nX - b[i][0], X[1] / nX - b[i][1], X[2] / nX - b[i][2]}};
+        double res = quadtorch_geo_norm3(e);
+        if (res > worst) worst = res;
+    }}
+    return worst;
+}}
+
+/* The geometric input layer: [p scaled to the box, vec(R), v / v_bound, flag] from the newest {k} frames. */
+static void quadtorch_geometry(const float obs[QUADTORCH_N_OBS], float out[16])
+{{
+    double p[{k}][3], R[{k}][3][3];
+    int ok = 1;
+    for (int f = 0; f < {k}; ++f)
+        if (!(quadtorch_geo_pose(obs + f * 2 * {m}, p[f], R[f]) < {lit(g.max_residual)})) ok = 0;
+    double same = 0.0;
+    for (int i = 0; i < 2 * {m}; ++i) {{
+        double d = fabs((double)obs[2 * {m} + i] - (double)obs[4 * {m} + i]);
+        if (d > same) same = d;
+    }}
+    double v[3];
+    for (int c = 0; c < 3; ++c)
+        v[c] = same < 1e-6 ? (p[0][c] - p[1][c]) / {lit(g.dt)}
+                           : (3.0 * p[0][c] - 4.0 * p[1][c] + p[2][c]) / {lit(2.0 * g.dt)};
+    double st[15];
+    for (int c = 0; c < 3; ++c) st[c] = p[0][c] * quadtorch_geo_p_scale[c] + quadtorch_geo_p_offset[c];
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) st[3 + 3 * r + c] = R[0][r][c];
+    for (int c = 0; c < 3; ++c) st[12 + c] = v[c] / {lit(g.v_bound)};
+    for (int i = 0; i < 15; ++i) {{
+        double z = st[i] < -3.0 ? -3.0 : (st[i] > 3.0 ? 3.0 : st[i]);
+        out[i] = ok ? (float)z : 0.0f;
+    }}
+    out[15] = ok ? 1.0f : 0.0f;
+}}
+
+"""
+
+
+def input_layer(module: nn.Module) -> nn.Module | None:
+    """An eager copy of the fixed input layer in front of an exported policy's MLP (the features'
+    geometric pose layer, :mod:`quadtorch.policies.geometry`), or ``None``."""
+    from quadtorch.policies.geometry import FeaturePoseInputs
+    for m in module.modules():
+        if getattr(m, "original_name", type(m).__name__) == "FeaturePoseInputs":
+            return FeaturePoseInputs.from_module(m)
+    return None
+
+
 def folded_layers(module: nn.Module) -> list[tuple[Tensor, Tensor, str | None]]:
     """The MLP's layers with the observation affine and mix folded into the first one (float64):
     ``W1 M diag(s) raw + (W1 M o + b1)`` for ``x = M (raw * s + o)``."""
@@ -82,7 +236,9 @@ def folded_layers(module: nn.Module) -> list[tuple[Tensor, Tensor, str | None]]:
     o = module.obs_offset.detach().double()
     M = module.obs_mix_t.detach().double().T
     W1, b1, act = layers[0]
-    layers[0] = ((W1 @ M) * s, b1 + W1 @ (M @ o), act)
+    n = s.numel()             # columns past the observation's: the input layer's extra values, as they are
+    Wo = W1[:, :n]
+    layers[0] = (torch.cat(((Wo @ M) * s, W1[:, n:]), dim=1), b1 + Wo @ (M @ o), act)
     return layers
 
 
@@ -99,8 +255,10 @@ def _c_array(name: str, x: Tensor) -> str:
 
 def c_header(module: nn.Module, guard: str = "QUADTORCH_POLICY_H") -> str:
     """The policy as C99 source: ``void quadtorch_policy(const float obs[QUADTORCH_N_OBS], float action[4])``."""
+    geometry = input_layer(module)
     layers = folded_layers(module)
-    n_obs = layers[0][0].shape[1]
+    n_obs = int(module.obs_scale.numel())
+    n_in = layers[0][0].shape[1]
     width = max(w.shape[0] for w, _, _ in layers)
     low = module.action_low.detach().double()
     high = module.action_high.detach().double()
@@ -117,8 +275,16 @@ def c_header(module: nn.Module, guard: str = "QUADTORCH_POLICY_H") -> str:
         parts.append(_c_array(f"quadtorch_b{i}", b.float()))
     parts.append(_c_array("quadtorch_action_low", low.float()))
     parts.append(_c_array("quadtorch_action_high", high.float()))
-    body = [f"static inline void quadtorch_policy(const float obs[QUADTORCH_N_OBS], float action[4])\n{{\n",
-            f"    float a[{width}], b[{width}];\n", "    const float *in = obs;\n    float *out = a;\n"]
+    body = []
+    if geometry is not None:
+        parts.append(_c_geometry(geometry))
+    body += [f"static inline void quadtorch_policy(const float obs[QUADTORCH_N_OBS], float action[4])\n{{\n",
+             f"    float a[{width}], b[{width}];\n", "    float *out = a;\n"]
+    if geometry is not None:     # the MLP reads [obs, the geometric layer's values]
+        body.append(f"    float x[{n_in}];\n    for (int i = 0; i < {n_obs}; ++i) x[i] = obs[i];\n"
+                    f"    quadtorch_geometry(obs, x + {n_obs});\n    const float *in = x;\n")
+    else:
+        body.append("    const float *in = obs;\n")
     for i, (w, _, act) in enumerate(layers):
         n_out, n_in = w.shape
         dst = "action" if i == len(layers) - 1 else "out"
@@ -152,6 +318,9 @@ def _plain(module: nn.Module) -> ExportedPolicy:
         for lin, (w, b, _) in zip(linears, layers):
             lin.weight.copy_(w.float())
             lin.bias.copy_(b.float())
+    inputs = input_layer(module)
+    if inputs is not None:
+        net = nn.Sequential(inputs.float(), *net)
     buf = {name: getattr(module, name).detach().float() for name in
            ("obs_scale", "obs_offset", "obs_mix_t", "action_low", "action_high")}
     return ExportedPolicy(net, buf["obs_scale"], buf["obs_offset"], buf["action_low"], buf["action_high"],

@@ -30,15 +30,29 @@ class MLPPolicy(nn.Module):
     """
 
     def __init__(self, obs_dim: int, hidden: Sequence[int], u_hover: Tensor, activation: str = "relu",
-                 out_init_scale: float = 0.01):
+                 out_init_scale: float = 0.01, inputs: nn.Module | None = None, extra_inputs: int = 0):
         super().__init__()
         self.obs_dim = obs_dim
         self.hidden = tuple(int(h) for h in hidden)
         self.activation = activation
         self.out_init_scale = float(out_init_scale)
-        self.net = mlp(obs_dim, self.hidden, 4, activation)
+        # ``inputs``: a fixed layer in front of the MLP (obs [N, D] -> [N, D + extra_inputs]), such as
+        # the features' geometric pose layer (quadtorch.policies.geometry); it travels into the export.
+        layers = mlp(obs_dim + int(extra_inputs), self.hidden, 4, activation)
+        self.net = layers if inputs is None else nn.Sequential(inputs, *layers)
+        self._has_inputs = inputs is not None
         self.register_buffer("u_hover", u_hover.detach().clone())
         self.reset_output_layer()
+
+    @property
+    def inputs(self) -> nn.Module | None:
+        """The fixed input layer (no parameters), or ``None``."""
+        return self.net[0] if self._has_inputs else None
+
+    @property
+    def body(self) -> nn.Sequential:
+        """The learned layers (what follows :attr:`inputs`)."""
+        return self.net[1:] if self._has_inputs else self.net
 
     @property
     def trunk(self) -> nn.Sequential:

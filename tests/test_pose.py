@@ -1,0 +1,125 @@
+"""Pose from the image of the ground features (quadtorch.sensors.pose) and the feature policies'
+geometric input layer (quadtorch.policies.geometry)."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from conftest import make_task
+from quadtorch.config import load_config
+from quadtorch.errors import ConfigError
+from quadtorch.policies.geometry import EXTRA_INPUTS, FeaturePoseInputs
+from quadtorch.sensors.pose import camera_unproject, pose_from_ground_points, smallest_eigenvector
+
+
+def _task64(n: int = 256, seed: int = 0):
+    return make_task(n, obs="features", dtype=torch.float64, randomize=True, seed=seed)
+
+
+def test_unproject_inverts_the_double_sphere_projection():
+    task = _task64()
+    cam = task.camera
+    g = torch.Generator().manual_seed(1)
+    X = torch.randn(4000, 3, generator=g, dtype=torch.float64)
+    X[:, 2] = X[:, 2].abs() + 0.05                     # in front of the camera: inside the injective cone
+    uv, _ = cam.project_camera(X)
+    size = torch.tensor([cam.width, cam.height], dtype=torch.float64)
+    b = camera_unproject(cam, uv / size * 2.0 - 1.0)
+    assert torch.allclose(b, X / X.norm(dim=-1, keepdim=True), atol=1e-10)
+
+
+def test_smallest_eigenvector_matches_eigh():
+    g = torch.Generator().manual_seed(2)
+    A = torch.randn(500, 14, 9, generator=g, dtype=torch.float64)
+    S = A.transpose(-1, -2) @ A
+    v = smallest_eigenvector(S)
+    ref = torch.linalg.eigh(S).eigenvectors[..., 0]
+    assert torch.allclose((v * ref).sum(-1).abs(), torch.ones(500, dtype=torch.float64), atol=1e-9)
+
+
+@pytest.mark.parametrize("init", ["default", "throw"])
+def test_pose_is_recovered_from_the_features(init):
+    task = _task64(1000)
+    q = task.initial_state(task.generator, init=init).quad
+    obs, _ = task.camera.observe(task.feature_points, q.p, q.R)
+    X = task.camera.world_to_camera(task.feature_points, q.p, q.R)
+    # every feature in front of the double-sphere cone (where the projection is one-to-one)
+    seen = (X[..., 2] > -task.camera._w2 * X.norm(dim=-1)).all(-1)
+    assert seen.float().mean() > 0.95
+    p, R = pose_from_ground_points(camera_unproject(task.camera, obs), task.feature_points, task.camera.R_cam_body)
+    assert torch.allclose(p[seen], q.p[seen], atol=1e-7)
+    assert torch.allclose(R[seen], q.R[seen], atol=1e-7)
+
+
+def test_pose_gradient_matches_finite_differences():
+    task = _task64(3)
+    q = task.initial_state(task.generator).quad
+    obs, _ = task.camera.observe(task.feature_points, q.p, q.R)
+    b = camera_unproject(task.camera, obs).detach().requires_grad_(True)
+
+    def f(b):
+        p, R = pose_from_ground_points(b / b.norm(dim=-1, keepdim=True), task.feature_points, task.camera.R_cam_body)
+        return p, R
+
+    assert torch.autograd.gradcheck(f, (b,), eps=1e-6, atol=1e-5)
+
+
+def _layer_task(n=256, **kw):
+    task = make_task(n, obs="features", randomize=True, seed=0, **kw)
+    return task, FeaturePoseInputs.from_task(task)
+
+
+def test_layer_gives_the_state_observation_the_features_imply():
+    task, layer = _layer_task()
+    state = task.initial_state(task.generator, init="default")
+    hover = task.u_hover.expand(task.num_envs, 4)
+    for _ in range(3):                                 # three frames in the history
+        state, _ = task.transition(state, hover, task.generator, auto_reset=False)
+    obs = task.observe(state)
+    x = layer(obs)
+    assert x.shape == (task.num_envs, task.obs_dim + EXTRA_INPUTS)
+    assert torch.equal(x[:, : task.obs_dim], obs)      # the observation itself is passed on
+    ok = x[:, -1] == 1.0
+    assert ok.float().mean() > 0.95
+    true = task.state_targets(state)                   # [p scaled, vec(R), v / v_bound]
+    est = x[:, task.obs_dim:-1]
+    assert (est[ok, :12] - true[ok, :12]).abs().max() < 2e-3
+    # velocity by a backward difference over 40 ms: close, not exact, under acceleration
+    assert (est[ok, 12:] - true[ok, 12:]).abs().max() * task.v_bound < 0.05
+    assert torch.all(est[~ok] == 0.0)
+
+
+def test_layer_flags_a_frame_it_cannot_explain():
+    task, layer = _layer_task(4)
+    state = task.initial_state(task.generator, init="default")
+    obs = task.observe(state)
+    assert torch.all(layer(obs)[:, -1] == 1.0)
+    raw = task.raw_observation(state).clone()
+    raw[1, 0:2] += 0.2                                 # one wild reading in the newest frame
+    x = layer(task.encoder(raw))
+    assert x[1, -1] == 0.0 and torch.all(x[1, task.obs_dim:-1] == 0.0)
+    assert torch.all(x[[0, 2, 3], -1] == 1.0)
+
+
+def test_first_step_velocity_is_zero_and_layer_scripts():
+    task, layer = _layer_task(8)
+    obs = task.observe(task.initial_state(task.generator))   # every frame a copy of the first
+    x = layer(obs)
+    assert (x[:, task.obs_dim + 12:task.obs_dim + 15]).abs().max() < 1e-4
+    scripted = torch.jit.script(layer)
+    assert torch.equal(scripted(obs), x)
+    assert torch.equal(FeaturePoseInputs.from_module(scripted)(obs), x)
+
+
+def test_geometry_settings_are_refused_by_name():
+    from quadtorch.training import validate_config
+    with pytest.raises(ConfigError, match="policy.geometry.enabled"):
+        validate_config(load_config(["algo=bptt", "obs=state", "+policy.geometry={enabled:true,max_residual:0.02,"
+                                     "frames:3,detach:true}"]))
+    with pytest.raises(ConfigError, match="policy.geometry.enabled"):
+        validate_config(load_config(["algo=ppo", "obs=features", "+policy.geometry={enabled:true,max_residual:0.02,"
+                                     "frames:3,detach:true}"]))
+    with pytest.raises(ConfigError, match="policy.geometry.frames"):
+        FeaturePoseInputs.from_task(make_task(2, obs="features"), frames_used=9)
+    with pytest.raises(ConfigError, match="policy.geometry.max_residual"):
+        FeaturePoseInputs.from_task(make_task(2, obs="features"), max_residual=0.0)
