@@ -586,9 +586,11 @@ class Run:
                 bar.update(1)
         if bar is not None:
             bar.close()
-        if last_eval is None:     # resumed a finished run
+        if last_eval is None:     # resumed a finished run, or no iterations (a distilled policy as it is)
             last_eval = self._evaluate(algo, final=True)
             self._write_curve()
+            if resume is None:
+                self._checkpoint(algo)
         return self._finish(algo, last_eval, compile_time)
 
     def _finish(self, algo, res: EvalResult, compile_time: float) -> dict[str, Any]:

@@ -76,6 +76,29 @@ def test_feature_run_end_to_end(feature_run):
     assert exported.obs_scale.numel() == 82                          # only the paper's feature observation
 
 
+def test_default_recipe_ends_with_the_distilled_policy_and_its_geometric_layer(tmp_path):
+    """The default (iterations=0): no BPTT stage, no BPTT compile; the exported policy is the
+    distilled one, with the geometric pose layer inside, and reads exactly the 82 feature values."""
+    from quadtorch.policies.geometry import FeaturePoseInputs
+    assert load_config(["algo=bptt", "obs=features"]).iterations == 0
+    assert load_config(["algo=bptt", "obs=features"]).policy.geometry.enabled
+    cfg = _cfg("iterations=0")
+    run = Run(cfg, tmp_path / "run")
+    s = run.train()
+    assert s["iterations"] == 0 and s["bptt_time_s"] == 0.0 and s["compile_time_s"] == 0.0
+    assert s["distill_rounds"] == 2 and isinstance(run.policy.inputs, FeaturePoseInputs)
+    exported = torch.jit.load(str(tmp_path / "run" / "policy.pt"))
+    assert exported.obs_scale.numel() == 82
+    assert (tmp_path / "run" / "checkpoint.pt").stat().st_size > 0     # evaluate and sweep read it
+    task = make_task(cfg, num_envs=16, grad="none")
+    obs = task.observe(task.initial_state(task.generator, init="throw"))
+    with torch.no_grad():
+        torch.testing.assert_close(exported(task.encoder.to_raw(obs)),
+                                   run.policy(obs).clamp(task.action_low, task.action_high), atol=1e-5, rtol=0)
+    with pytest.raises(Exception):
+        exported(torch.zeros(2, 81))
+
+
 def test_distilled_policy_flies_like_the_trained_one_from_the_contract(feature_run):
     """The exported file, fed observations assembled from its docstring alone (not the task's
     observation code), flies exactly as the trained policy does in the project's evaluation."""

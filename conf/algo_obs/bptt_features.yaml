@@ -67,7 +67,7 @@ distill:
   episode_steps: 500        # 10 s DAgger episodes (null: the task's): the student's own hover is labelled too
   init: mix                 # initial distribution of the DAgger episodes
   compile: false            # torch.compile the DAgger task's step (null: follow `compile`)
-  rounds: 10
+  rounds: 5                 # DAgger rounds, round 0 flown by the teacher (docs/results.md: rounds and throws)
   beta: 0.0                 # round r >= 1: the teacher flies an environment with probability beta^r
   epochs: 20                # fitting epochs after every round
   max_fit_pairs: 250000     # each epoch over a random sample of at most this many aggregated pairs
