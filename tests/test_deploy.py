@@ -36,6 +36,20 @@ int main(int argc, char **argv) {
 """
 
 
+def _run_c(folder, x: torch.Tensor) -> torch.Tensor:
+    """The header ``folder/policy.h`` compiled (strict C99) and run on the rows of ``x``."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler on this machine")
+    (folder / "main.c").write_text(MAIN_C)
+    exe = folder / "policy_c"
+    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror", "-o", str(exe),
+                    str(folder / "main.c"), "-I", str(folder), "-lm"], check=True, capture_output=True)
+    x.numpy().astype(np.float32).tofile(folder / "obs.bin")
+    subprocess.run([str(exe), str(folder / "obs.bin"), str(folder / "act.bin")], check=True)
+    return torch.from_numpy(np.fromfile(folder / "act.bin", dtype=np.float32).reshape(-1, 4))
+
+
 def _observations(task, n: int = 1000) -> torch.Tensor:
     """Raw observations of the contract: states the task visits, perturbed (1,000 rows)."""
     g = torch.Generator().manual_seed(1)
@@ -82,16 +96,7 @@ def test_every_format_computes_the_exported_policy(tmp_path, obs, kind, activati
     got = session.run(None, {"obs": x.numpy()})[0]
     np.testing.assert_allclose(got, want.numpy(), atol=1e-5, rtol=0)
 
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        pytest.skip("no C compiler on this machine")
-    (tmp_path / "main.c").write_text(MAIN_C)
-    exe = tmp_path / "policy_c"
-    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror", "-o", str(exe),
-                    str(tmp_path / "main.c"), "-I", str(tmp_path), "-lm"], check=True, capture_output=True)
-    x.numpy().astype(np.float32).tofile(tmp_path / "obs.bin")
-    subprocess.run([str(exe), str(tmp_path / "obs.bin"), str(tmp_path / "act.bin")], check=True)
-    got_c = torch.from_numpy(np.fromfile(tmp_path / "act.bin", dtype=np.float32).reshape(-1, 4))
+    got_c = _run_c(tmp_path, x)
     truth = _reference64(module, x)
     # the header folds the observation scaling and the history mix into the first layer and runs in
     # float32: within 1e-5 of each command's range of the float64 function, as PyTorch's float32 is
@@ -153,7 +158,8 @@ def test_onboard_controller_issues_the_simulator_loops_commands(tmp_path, obs):
             torch.testing.assert_close(command, u[i], atol=1e-5, rtol=1e-6)
 
 
-def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path):
+@pytest.mark.parametrize("frames", [3, 2])
+def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path, frames):
     """A feature policy with the geometric pose layer in front (policy.geometry): .pt2, ONNX and the
     C header (the layer in double precision C) against the TorchScript policy, on the task's own
     observations (the layer's fits hold) and on perturbed ones (its flag drops)."""
@@ -161,7 +167,7 @@ def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path):
     task = make_task(500, obs="features", randomize=True)
     torch.manual_seed(0)
     policy = MLPPolicy(task.obs_dim, [64, 48], task.u_hover, "relu", out_init_scale=0.5,
-                       inputs=FeaturePoseInputs.from_task(task), extra_inputs=EXTRA_INPUTS)
+                       inputs=FeaturePoseInputs.from_task(task, frames_used=frames), extra_inputs=EXTRA_INPUTS)
     state = task.initial_state(task.generator, init="throw")
     hover = task.u_hover.expand(task.num_envs, 4)
     for _ in range(3):
@@ -180,16 +186,7 @@ def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path):
     ort = pytest.importorskip("onnxruntime")
     got = ort.InferenceSession(out["onnx"]).run(None, {"obs": x.numpy()})[0]
     np.testing.assert_allclose(got, want.numpy(), atol=1e-5, rtol=0)
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        pytest.skip("no C compiler on this machine")
-    (tmp_path / "main.c").write_text(MAIN_C)
-    exe = tmp_path / "policy_c"
-    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror", "-o", str(exe),
-                    str(tmp_path / "main.c"), "-I", str(tmp_path), "-lm"], check=True, capture_output=True)
-    x.numpy().astype(np.float32).tofile(tmp_path / "obs.bin")
-    subprocess.run([str(exe), str(tmp_path / "obs.bin"), str(tmp_path / "act.bin")], check=True)
-    got_c = torch.from_numpy(np.fromfile(tmp_path / "act.bin", dtype=np.float32).reshape(-1, 4))
+    got_c = _run_c(tmp_path, x)
     # the header reads the raw frames directly (the torch layer recovers them from the encoded
     # observation, float32 rounding): within 1e-4 of each command's range
     assert ((got_c - want).abs() <= 1e-4 * span).all(), (got_c - want).abs().max(0)

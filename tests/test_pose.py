@@ -111,6 +111,19 @@ def test_first_step_velocity_is_zero_and_layer_scripts():
     assert torch.equal(FeaturePoseInputs.from_module(scripted)(obs), x)
 
 
+def test_two_frames_give_the_first_order_velocity():
+    task = make_task(64, obs="features", randomize=True, seed=0)
+    state = task.initial_state(task.generator, init="default")
+    for _ in range(2):
+        state, _ = task.transition(state, task.u_hover.expand(64, 4), task.generator, auto_reset=False)
+    obs = task.observe(state)
+    two, three = FeaturePoseInputs.from_task(task, frames_used=2)(obs), FeaturePoseInputs.from_task(task)(obs)
+    ok = (two[:, -1] == 1.0) & (three[:, -1] == 1.0)
+    assert ok.float().mean() > 0.9
+    torch.testing.assert_close(two[ok, :-4], three[ok, :-4])                  # the same pose
+    assert (two[ok, -4:-1] - three[ok, -4:-1]).abs().max() * task.v_bound < 0.1   # velocities 10 ms apart
+
+
 def test_geometry_settings_are_refused_by_name():
     from quadtorch.training import validate_config
     with pytest.raises(ConfigError, match="policy.geometry.enabled"):

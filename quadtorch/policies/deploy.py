@@ -87,6 +87,19 @@ def _c_geometry(g: nn.Module) -> str:
     alpha = float(g.alpha)
     clamp_r2 = (f"    if (r2 > {lit((1.0 - 1e-6) / (2.0 * alpha - 1.0))}) r2 = {lit((1.0 - 1e-6) / (2.0 * alpha - 1.0))};\n"
                 if alpha > 0.5 else "")
+    if k < 3:
+        velocity = f"""    double v[3];
+    for (int c = 0; c < 3; ++c) v[c] = (p[0][c] - p[1][c]) / {lit(g.dt)};"""
+    else:     # first order while the history holds copies of the first frame, as the layer
+        velocity = f"""    double same = 0.0;
+    for (int i = 0; i < 2 * {m}; ++i) {{
+        double d = fabs((double)obs[2 * {m} + i] - (double)obs[4 * {m} + i]);
+        if (d > same) same = d;
+    }}
+    double v[3];
+    for (int c = 0; c < 3; ++c)
+        v[c] = same < 1e-6 ? (p[0][c] - p[1][c]) / {lit(g.dt)}
+                           : (3.0 * p[0][c] - 4.0 * p[1][c] + p[2][c]) / {lit(2.0 * g.dt)};"""
     return f"""#define QUADTORCH_GEO_POINTS {m}
 static const double quadtorch_geo_points[{m}][3] = {rows(pts)};
 static const double quadtorch_geo_R_cb[3][3] = {rows(g.R_cam_body.detach().double())};
@@ -194,15 +207,7 @@ static void quadtorch_geometry(const float obs[QUADTORCH_N_OBS], float out[16])
     int ok = 1;
     for (int f = 0; f < {k}; ++f)
         if (!(quadtorch_geo_pose(obs + f * 2 * {m}, p[f], R[f]) < {lit(g.max_residual)})) ok = 0;
-    double same = 0.0;
-    for (int i = 0; i < 2 * {m}; ++i) {{
-        double d = fabs((double)obs[2 * {m} + i] - (double)obs[4 * {m} + i]);
-        if (d > same) same = d;
-    }}
-    double v[3];
-    for (int c = 0; c < 3; ++c)
-        v[c] = same < 1e-6 ? (p[0][c] - p[1][c]) / {lit(g.dt)}
-                           : (3.0 * p[0][c] - 4.0 * p[1][c] + p[2][c]) / {lit(2.0 * g.dt)};
+{velocity}
     double st[15];
     for (int c = 0; c < 3; ++c) st[c] = p[0][c] * quadtorch_geo_p_scale[c] + quadtorch_geo_p_offset[c];
     for (int r = 0; r < 3; ++r)
@@ -348,6 +353,8 @@ def export_onnx(module: nn.Module, path: str | Path) -> Path:
     def write(p: Path) -> None:
         # the exporter lists, as warnings, every torchvision operator it cannot register: noise here
         logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
+        for name in ("onnxscript", "onnx_ir"):       # their optimiser passes log every step at INFO
+            logging.getLogger(name).setLevel(logging.WARNING)
         torch.onnx.export(plain, (torch.zeros(2, n),), str(p), input_names=["obs"], output_names=["action"],
                           dynamic_shapes=({0: torch.export.Dim("batch", min=1, max=1 << 20)},), opset_version=opset,
                           dynamo=True, external_data=False, verbose=False)

@@ -101,11 +101,12 @@ class FeaturePoseInputs(nn.Module):
         X = X / torch.linalg.vector_norm(X, dim=-1, keepdim=True).clamp(min=1e-12)
         residual = torch.linalg.vector_norm(X - b, dim=-1).amax(-1)               # [N, k]
         ok = (residual < self.max_residual).all(-1)
-        # Frames repeated at an episode's start (the history holds copies): a lower-order difference.
-        same1 = (frames[:, 1] - frames[:, 2]).abs().amax(-1).amax(-1) < 1e-6   # after the encoder's round trip
-        v2 = (3.0 * p[:, 0] - 4.0 * p[:, 1] + p[:, 2]) / (2.0 * self.dt)
-        v1 = (p[:, 0] - p[:, 1]) / self.dt
-        v = torch.where(same1.unsqueeze(-1), v1, v2)
+        v = (p[:, 0] - p[:, 1]) / self.dt
+        if k >= 3:
+            # Frames repeated at an episode's start (the history holds copies): the first-order difference.
+            same1 = (frames[:, 1] - frames[:, 2]).abs().amax(-1).amax(-1) < 1e-6   # after the encoder's round trip
+            v2 = (3.0 * p[:, 0] - 4.0 * p[:, 1] + p[:, 2]) / (2.0 * self.dt)
+            v = torch.where(same1.unsqueeze(-1), v, v2)
         return p[:, 0], R[:, 0], v, ok
 
     def forward(self, obs: Tensor) -> Tensor:
