@@ -18,5 +18,8 @@ algo:
     weight: 10.0
 task:
   init: mix               # training episodes from the default and the throw distributions (task.init_mix)
+  init_mix:               # 3 in 4 from throws (docs/results.md, throw recovery)
+    default: 0.25
+    throw: 0.75
 pretrain:
   enabled: false
