@@ -61,8 +61,9 @@ def validate_config(cfg: DictConfig) -> None:
         starts_trained = key == "iterations" and (bool(OmegaConf.select(cfg, "teacher.enabled", default=False))
                                                   or bool(OmegaConf.select(cfg, "pretrain.enabled", default=False)))
         if not isinstance(v, int) or isinstance(v, bool) or v < (0 if starts_trained else 1):
-            raise ConfigError(key, f"must be a positive integer, got {v!r}"
-                              + (" (0 only after distillation or pretraining)" if key == "iterations" else ""))
+            what = "a non-negative integer (0: the distilled or pretrained policy as it is)" if starts_trained \
+                else "a positive integer"
+            raise ConfigError(key, f"must be {what}, got {v!r}")
     geo = OmegaConf.select(cfg, "policy.geometry")
     if geo is not None and bool(geo.get("enabled", False)):
         if cfg.obs.type != "features":
