@@ -39,7 +39,8 @@ ALGORITHMS = ("bptt", "ppo")
 
 # every boolean of the configuration: text such as `compile=no` must not count as true
 BOOLEAN_KEYS = ("compile", "progress", "export", "task.randomize", "task.check_finite", "task.reward.crash_penalty",
-                "pretrain.enabled", "teacher.enabled", "eval.throw", "eval.long_every_eval", "eval.video")
+                "pretrain.enabled", "teacher.enabled", "eval.throw", "eval.long_every_eval", "eval.video",
+                "policy.geometry.enabled", "policy.geometry.detach")
 NULLABLE_BOOLEAN_KEYS = ("eval.compile", "distill.compile")
 
 
@@ -65,14 +66,11 @@ def validate_config(cfg: DictConfig) -> None:
                 else "a positive integer"
             raise ConfigError(key, f"must be {what}, got {v!r}")
     geo = OmegaConf.select(cfg, "policy.geometry")
-    if geo is not None and bool(geo.get("enabled", False)):
+    if geo is not None and geo.get("enabled", False):
         if cfg.obs.type != "features":
             raise ConfigError("policy.geometry.enabled", "the geometric pose layer reads feature observations (obs=features)")
         if cfg.algo.name != "bptt":
             raise ConfigError("policy.geometry.enabled", "only the BPTT trainer's policy takes the geometric pose layer")
-        for key in ("enabled", "detach"):
-            if not isinstance(geo.get(key), bool):
-                raise ConfigError(f"policy.geometry.{key}", f"must be true or false, got {geo.get(key)!r}")
     if not isinstance(cfg.seed, int):
         raise ConfigError("seed", f"must be an integer, got {cfg.seed!r}")
     if cfg.obs.type not in ("state", "features"):
@@ -180,7 +178,7 @@ def build_policy(cfg: DictConfig, task) -> MLPPolicy:
     geo = OmegaConf.select(cfg, "policy.geometry")
     if geo is not None and bool(geo.enabled):
         from quadtorch.policies.geometry import EXTRA_INPUTS, FeaturePoseInputs
-        inputs = FeaturePoseInputs.from_task(task, float(geo.max_residual), bool(geo.detach), int(geo.frames))
+        inputs = FeaturePoseInputs.from_task(task, geo)
         extra = EXTRA_INPUTS
     return MLPPolicy(task.obs_dim, list(cfg.policy.hidden), task.u_hover, cfg.policy.activation,
                      float(cfg.policy.out_init_scale), inputs, extra).to(device=task.device, dtype=task.dtype)

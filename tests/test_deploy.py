@@ -163,11 +163,13 @@ def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path, fr
     """A feature policy with the geometric pose layer in front (policy.geometry): .pt2, ONNX and the
     C header (the layer in double precision C) against the TorchScript policy, on the task's own
     observations (the layer's fits hold) and on perturbed ones (its flag drops)."""
+    from quadtorch.config import load_config
     from quadtorch.policies.geometry import EXTRA_INPUTS, FeaturePoseInputs
+    geo = {**load_config(["algo=bptt", "obs=features"]).policy.geometry, "frames": frames}
     task = make_task(500, obs="features", randomize=True)
     torch.manual_seed(0)
     policy = MLPPolicy(task.obs_dim, [64, 48], task.u_hover, "relu", out_init_scale=0.5,
-                       inputs=FeaturePoseInputs.from_task(task, frames_used=frames), extra_inputs=EXTRA_INPUTS)
+                       inputs=FeaturePoseInputs.from_task(task, geo), extra_inputs=EXTRA_INPUTS)
     state = task.initial_state(task.generator, init="throw")
     hover = task.u_hover.expand(task.num_envs, 4)
     for _ in range(3):

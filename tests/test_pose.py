@@ -12,6 +12,9 @@ from quadtorch.policies.geometry import EXTRA_INPUTS, FeaturePoseInputs
 from quadtorch.sensors.pose import camera_unproject, pose_from_ground_points, smallest_eigenvector
 
 
+GEO = dict(load_config(["algo=bptt", "obs=features"]).policy.geometry)    # the default's settings
+
+
 def _task64(n: int = 256, seed: int = 0):
     return make_task(n, obs="features", dtype=torch.float64, randomize=True, seed=seed)
 
@@ -66,7 +69,7 @@ def test_pose_gradient_matches_finite_differences():
 
 def _layer_task(n=256, **kw):
     task = make_task(n, obs="features", randomize=True, seed=0, **kw)
-    return task, FeaturePoseInputs.from_task(task)
+    return task, FeaturePoseInputs.from_task(task, GEO)
 
 
 def test_layer_gives_the_state_observation_the_features_imply():
@@ -117,7 +120,7 @@ def test_two_frames_give_the_first_order_velocity():
     for _ in range(2):
         state, _ = task.transition(state, task.u_hover.expand(64, 4), task.generator, auto_reset=False)
     obs = task.observe(state)
-    two, three = FeaturePoseInputs.from_task(task, frames_used=2)(obs), FeaturePoseInputs.from_task(task)(obs)
+    two, three = FeaturePoseInputs.from_task(task, {**GEO, "frames": 2})(obs), FeaturePoseInputs.from_task(task, GEO)(obs)
     ok = (two[:, -1] == 1.0) & (three[:, -1] == 1.0)
     assert ok.float().mean() > 0.9
     torch.testing.assert_close(two[ok, :-4], three[ok, :-4])                  # the same pose
@@ -133,6 +136,6 @@ def test_geometry_settings_are_refused_by_name():
         validate_config(load_config(["algo=ppo", "obs=features", "+policy.geometry={enabled:true,max_residual:0.02,"
                                      "frames:3,detach:true}"]))
     with pytest.raises(ConfigError, match="policy.geometry.frames"):
-        FeaturePoseInputs.from_task(make_task(2, obs="features"), frames_used=9)
+        FeaturePoseInputs.from_task(make_task(2, obs="features"), {**GEO, "frames": 9})
     with pytest.raises(ConfigError, match="policy.geometry.max_residual"):
-        FeaturePoseInputs.from_task(make_task(2, obs="features"), max_residual=0.0)
+        FeaturePoseInputs.from_task(make_task(2, obs="features"), {**GEO, "max_residual": 0.0})

@@ -91,9 +91,10 @@ def test_default_recipe_ends_with_the_distilled_policy_and_its_geometric_layer(t
     assert exported.obs_scale.numel() == 82
     assert (tmp_path / "run" / "checkpoint.pt").stat().st_size > 0     # evaluate and sweep read it
     task = make_task(cfg, num_envs=16, grad="none")
-    obs = task.observe(task.initial_state(task.generator, init="throw"))
-    with torch.no_grad():
-        torch.testing.assert_close(exported(task.encoder.to_raw(obs)),
+    state = task.initial_state(task.generator, init="throw")
+    obs = task.observe(state)
+    with torch.no_grad():                  # the file reads the raw observation of the contract
+        torch.testing.assert_close(exported(task.raw_observation(state)),
                                    run.policy(obs).clamp(task.action_low, task.action_high), atol=1e-5, rtol=0)
     with pytest.raises(Exception):
         exported(torch.zeros(2, 81))

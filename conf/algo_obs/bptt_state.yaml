@@ -7,8 +7,8 @@ policy:
 algo:
   lr: 1.0e-2
   # surrogate gradients of the lagged simple model (rate loop and rotor lag): they reach the
-  # full-model gradients' final return (-4.65) at the surrogate's cost, while the paper's simple
-  # model falls back to about -7 (docs/results.md, gradient ablation). The paper's setting is
+  # full-model gradients' final return at the surrogate's cost, while the paper's simple model
+  # falls back (docs/results.md, gradient ablation). The paper's setting is
   # algo.grad=simple; algo.grad_full_from=N switches to full-model gradients from iteration N.
   grad: lagged
   grad_full_from: null

@@ -81,9 +81,15 @@ def _c_geometry(g: nn.Module) -> str:
     (double precision inside, as the layer computes): ``quadtorch_geometry(obs, out[16])``."""
     pts = g.points.detach().double()
     m, k = int(g.n_points), int(g.frames_used)
-    lit = lambda v: f"{float(v):.17g}"
-    rows = lambda x: "{" + ", ".join("{" + ", ".join(lit(v) for v in r) + "}" for r in x.tolist()) + "}"
-    vec = lambda x: "{" + ", ".join(lit(v) for v in x.tolist()) + "}"
+
+    def lit(v) -> str:                 # exact double literal
+        return f"{float(v):.17g}"
+
+    def vec(x: Tensor) -> str:
+        return "{" + ", ".join(lit(v) for v in x.tolist()) + "}"
+
+    def rows(x: Tensor) -> str:
+        return "{" + ", ".join(vec(r) for r in x) + "}"
     alpha = float(g.alpha)
     clamp_r2 = (f"    if (r2 > {lit((1.0 - 1e-6) / (2.0 * alpha - 1.0))}) r2 = {lit((1.0 - 1e-6) / (2.0 * alpha - 1.0))};\n"
                 if alpha > 0.5 else "")
@@ -377,6 +383,7 @@ def export_all(module: nn.Module, folder: str | Path, formats=tuple(FORMATS), st
     unknown = sorted(set(formats) - set(FORMATS))
     if unknown:
         raise ConfigError("export_formats", f"unknown format {unknown[0]!r}; choose from {sorted(FORMATS)}")
+    folder.mkdir(parents=True, exist_ok=True)
     return {f: str(FORMATS[f][1](module, folder / f"{stem}.{FORMATS[f][0]}")) for f in formats}
 
 

@@ -21,12 +21,13 @@ feature observation; the layer travels inside it (TorchScript, ``torch.export``)
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
 
-from quadtorch.sensors.pose import pose_from_ground_points, unproject
+from quadtorch.sensors.camera import world_to_camera
+from quadtorch.sensors.pose import SQUARINGS, pose_from_ground_points, unproject
 
 EXTRA_INPUTS = 16
 
@@ -36,8 +37,7 @@ class FeaturePoseInputs(nn.Module):
 
     def __init__(self, intrinsics: Sequence[float], R_cam_body: Tensor, points: Tensor, n_frames: int, dt: float,
                  encoder_scale: Tensor, encoder_offset: Tensor, encoder_mix: Tensor | None, box_low: Tensor,
-                 box_high: Tensor, v_bound: float, max_residual: float = 0.02, detach: bool = True,
-                 frames_used: int = 3):
+                 box_high: Tensor, v_bound: float, max_residual: float, detach: bool, frames_used: int):
         super().__init__()
         from quadtorch.errors import ConfigError
         if not 2 <= frames_used <= n_frames:
@@ -52,7 +52,7 @@ class FeaturePoseInputs(nn.Module):
         self.max_residual = float(max_residual)
         self.detach = bool(detach)
         self.v_bound = float(v_bound)
-        self.squarings = 40          # of the eigenvector solve (quadtorch.sensors.pose.smallest_eigenvector)
+        self.squarings = SQUARINGS   # of the eigenvector solve (quadtorch.sensors.pose.smallest_eigenvector)
         f64 = dict(dtype=torch.float64, device=points.device)
         self.register_buffer("points", points.detach().to(**f64).clone())
         self.register_buffer("R_cam_body", R_cam_body.detach().to(**f64).clone())
@@ -67,13 +67,18 @@ class FeaturePoseInputs(nn.Module):
         self.register_buffer("p_offset", -(high + low) / (high - low))
 
     @classmethod
-    def from_task(cls, task, max_residual: float = 0.02, detach: bool = True, frames_used: int = 3
-                  ) -> "FeaturePoseInputs":
-        """The layer for a feature task: its camera, ground points, frame period and observation encoder."""
+    def from_task(cls, task, settings: Mapping[str, Any]) -> "FeaturePoseInputs":
+        """The layer for a feature task (its camera, ground points, frame period and observation
+        encoder) with the ``policy.geometry`` settings (``max_residual``, ``detach``, ``frames``)."""
+        from quadtorch.errors import ConfigError
+        for key in ("max_residual", "detach", "frames"):
+            if key not in settings:
+                raise ConfigError(f"policy.geometry.{key}", "missing")
         cam, enc = task.camera, task.encoder
         return cls((cam.xi, cam.alpha, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height), cam.R_cam_body,
                    task.feature_points, int(task.n_frames), float(task.dt), enc.scale, enc.offset, enc.mix,
-                   task.box_low, task.box_high, float(task.v_bound), max_residual, detach, frames_used)
+                   task.box_low, task.box_high, float(task.v_bound), float(settings["max_residual"]),
+                   bool(settings["detach"]), int(settings["frames"]))
 
     @classmethod
     def from_module(cls, m: nn.Module) -> "FeaturePoseInputs":
@@ -95,9 +100,8 @@ class FeaturePoseInputs(nn.Module):
         # float64 inside whatever the policy's dtype (the buffers follow .to(); their values are exact).
         points, R_cb = self.points.to(torch.float64), self.R_cam_body.to(torch.float64)
         p, R = pose_from_ground_points(b, points, R_cb, self.squarings)                          # [N, k, 3], [N, k, 3, 3]
-        # Residual: observed bearings against the fitted pose's (M = R_cb R^T, X = M (P - p)).
-        M = R_cb @ R.transpose(-1, -2)
-        X = ((points.unsqueeze(0).unsqueeze(0) - p.unsqueeze(-2)).unsqueeze(-2) * M.unsqueeze(-3)).sum(-1)
+        # Residual: observed bearings against the ones the fitted pose predicts.
+        X = world_to_camera(points, p, R, R_cb)                                # [N, k, M, 3]
         X = X / torch.linalg.vector_norm(X, dim=-1, keepdim=True).clamp(min=1e-12)
         residual = torch.linalg.vector_norm(X - b, dim=-1).amax(-1)               # [N, k]
         ok = (residual < self.max_residual).all(-1)

@@ -33,6 +33,14 @@ _TINY = 1e-30
 OUT_OF_VIEW_MODES = ("project", "mask")
 
 
+def world_to_camera(points: Tensor, p: Tensor, R: Tensor, R_cam_body: Tensor) -> Tensor:
+    """``R_CB R^T (P - p)``: world points ``[M, 3]`` in the camera frames of poses ``p [..., 3]``,
+    ``R [..., 3, 3]`` (body to world), ``[..., M, 3]``."""
+    d = points.unsqueeze(0) - p.unsqueeze(-2)                          # [..., M, 3]
+    M = torch.matmul(R_cam_body, R.transpose(-1, -2))                  # [..., 3, 3] world -> camera
+    return (M.unsqueeze(-3) * d.unsqueeze(-2)).sum(-1)
+
+
 @dataclass(frozen=True)
 class DoubleSphereCamera:
     xi: float
@@ -105,9 +113,7 @@ class DoubleSphereCamera:
 
     def world_to_camera(self, points: Tensor, p: Tensor, R: Tensor) -> Tensor:
         """``R_CB R^T (P - p)`` for world points ``[M, 3]`` and poses ``[N, 3]``, ``[N, 3, 3]``: ``[N, M, 3]``."""
-        d = points.unsqueeze(0) - p.unsqueeze(-2)                          # [N, M, 3]
-        M = torch.matmul(self.R_cam_body, R.transpose(-1, -2))             # [N, 3, 3] world -> camera
-        return (M.unsqueeze(-3) * d.unsqueeze(-2)).sum(-1)
+        return world_to_camera(points, p, R, self.R_cam_body)
 
     def normalized(self, uv: Tensor, keep: Tensor) -> Tensor:
         """Pixels to ``[-1, 1]`` by the image size (clipped to ``project_bound``); points where

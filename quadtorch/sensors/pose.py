@@ -15,6 +15,9 @@ from torch import Tensor
 
 from quadtorch.sensors.camera import DoubleSphereCamera
 
+# squarings of the eigenvector solve: other directions damped by ((c - lambda_1) / c)^(2^40)
+SQUARINGS = 40
+
 
 
 def unproject(normalized: Tensor, xi: float, alpha: float, fx: float, fy: float, cx: float, cy: float,
@@ -41,7 +44,7 @@ def camera_unproject(camera: DoubleSphereCamera, normalized: Tensor) -> Tensor:
                      float(camera.width), float(camera.height))
 
 
-def smallest_eigenvector(S: Tensor, squarings: int = 40) -> Tensor:
+def smallest_eigenvector(S: Tensor, squarings: int = SQUARINGS) -> Tensor:
     """Unit eigenvector ``[..., K]`` of the smallest eigenvalue of symmetric positive semi-definite
     ``S [..., K, K]`` by repeated squaring of ``tr(S) I - S`` (normalised each time): matrix
     products only, so that the layer exports to ONNX and to plain C, and its gradient has no
@@ -60,7 +63,7 @@ def smallest_eigenvector(S: Tensor, squarings: int = 40) -> Tensor:
 
 
 def pose_from_ground_points(bearings: Tensor, points: Tensor, R_cam_body: Tensor,
-                            squarings: int = 40) -> tuple[Tensor, Tensor]:
+                            squarings: int = SQUARINGS) -> tuple[Tensor, Tensor]:
     """Position ``p [..., 3]`` and attitude ``R [..., 3, 3]`` (body to world) of the vehicle that
     sees the ground points ``points [M, 3]`` (``z = 0``, at least 4, not collinear) along the
     camera-frame unit bearings ``bearings [..., M, 3]``."""
