@@ -90,10 +90,24 @@ def make_task(cfg: DictConfig, num_envs: int | None = None, grad: str | None = N
     last three through :func:`compose_task`).
 
     ``episode_steps``, ``init`` and ``randomize`` override those task settings; other keyword
-    arguments go to the task's constructor (``seed``, ``compile``, ``dynamic``, ``delay``)."""
-    top = {k: cfg.get(k) for k in ("num_envs", "device", "dtype", "seed", "compile", "grad")}
+    arguments go to the task's constructor (``delay``, ``dtype``, ``device``). The task is pure: the
+    seed and ``torch.compile`` belong to whoever runs it (:func:`make_env`,
+    :class:`~quadtorch.tasks.runner.Stepper`)."""
+    top = {k: cfg.get(k) for k in ("num_envs", "device", "dtype", "grad")}
     return _build_task(as_container(cfg.task), as_container(cfg.quadrotor), as_container(cfg.camera),
                        as_container(cfg.obs), top, num_envs, grad, kwargs)
+
+
+def make_env(cfg: DictConfig, num_envs: int | None = None, grad: str | None = None, seed: int | None = None,
+             compile: bool | None = None, dynamic: bool | None = False, **kwargs):
+    """A stateful batch (:class:`~quadtorch.tasks.runner.TaskEnv`) over :func:`make_task`'s task,
+    seeded with ``seed`` (default ``cfg.seed``), its step compiled when ``compile`` (default
+    ``cfg.compile``)."""
+    from quadtorch.tasks.runner import TaskEnv
+
+    task = make_task(cfg, num_envs=num_envs, grad=grad, **kwargs)
+    return TaskEnv(task, seed=int(cfg.seed if seed is None else seed),
+                   compile=bool(cfg.get("compile") if compile is None else compile), dynamic=dynamic)
 
 
 def _build_task(task_cfg: dict, quad_cfg: dict, cam_cfg: dict, obs_cfg: dict, top: dict, num_envs: int | None,
@@ -111,8 +125,6 @@ def _build_task(task_cfg: dict, quad_cfg: dict, cam_cfg: dict, obs_cfg: dict, to
         grad=grad if grad is not None else (top.get("grad") or "simple"),
         device=resolve_device(top["device"]),
         dtype=resolve_dtype(top["dtype"]),
-        seed=int(top["seed"]),
-        compile=bool(top.get("compile") or False),
     )
     options.update(kwargs)
     cls = task_class(str(task_cfg.get("name", "hover")))
@@ -144,6 +156,6 @@ def compose_task(task: str = "hover", obs: str = "state", quadrotor: str = "exam
             raise ConfigError(f"{group}_overrides.{unknown[0]}",
                               f"not a {group} setting; the keys are {sorted(groups[group])}")
         groups[group].update(copy.deepcopy(dict(extra)))
-    top = {k: full.get(k) for k in ("num_envs", "device", "dtype", "seed", "compile")}
+    top = {k: full.get(k) for k in ("num_envs", "device", "dtype")}
     return _build_task(groups["task"], groups["quadrotor"], groups["camera"], groups["obs"], top, num_envs, None,
                        kwargs)

@@ -73,13 +73,13 @@ def evaluate_exported(path: str | Path, overrides: list[str]) -> dict:
     if kind is None:
         raise ConfigError("policy", f"{str(path)!r} takes {n_in} values; the contracts have 27 (state) or 82 (features)")
     cfg = load_config([f"obs={kind}", "compile=false", "eval.seed=777", *overrides])
-    task = make_task(cfg, num_envs=int(cfg.eval.num_envs), grad="none", seed=int(cfg.eval.seed))
+    task = make_task(cfg, num_envs=int(cfg.eval.num_envs), grad="none")
     report = {"policy": str(path), "observation": kind, "init": str(cfg.eval.init), "seed": int(cfg.eval.seed)}
     tol = cfg.eval.success
     for seconds in (float(cfg.eval.seconds), float(cfg.eval.long_seconds)):
-        task.seed(int(cfg.eval.seed))
-        initial = task.sample_initial(init=str(cfg.eval.init))
-        res = fly_exported(policy, task, kind, initial, int(round(seconds / task.dt)))
+        g = torch.Generator(device=task.device).manual_seed(int(cfg.eval.seed))
+        initial = task.reset(g, init=str(cfg.eval.init))
+        res = fly_exported(policy, task, kind, initial, int(round(seconds / task.dt)), g)
         ok = ~res["crashed"] & (res["position_error"] < float(tol.position_tol)) & \
             (res["speed"] < float(tol.velocity_tol)) & (res["cos_tilt"] > math.cos(math.radians(float(tol.tilt_tol_deg))))
         report[f"{seconds:g}s"] = {"eval_return": round(float(res["return"].mean()), 5),
@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"error: sweep: must be true or false, got {args['sweep']!r}")
     if sweep == "true":
         return _sweep(cfg, act, out, overrides)
-    evaluator = Evaluator(cfg.eval, partial(make_task, cfg))
+    evaluator = Evaluator(cfg.eval, partial(make_task, cfg), compile=bool(cfg.compile))
     report = {}
     for seconds in (float(cfg.eval.seconds), float(cfg.eval.long_seconds)):
         res = evaluator.run(act, seconds=seconds)

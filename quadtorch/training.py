@@ -31,6 +31,7 @@ from quadtorch.policies import MLPPolicy, export_policy
 from quadtorch.policies.deploy import FORMATS, export_all, load_exported
 from quadtorch.tasks import task_names
 from quadtorch.tasks.noise import STATE_KEYS
+from quadtorch.tasks.runner import episode_generator
 from quadtorch.utils.checkpoint import load_checkpoint, remove_stray_tmp, save_checkpoint
 
 CURVE_COLUMNS = ("phase", "iteration", "env_steps", "wall_time_s", "eval_return", "success_rate")
@@ -357,7 +358,7 @@ class Run:
         self.make_task = partial(make_task, cfg)
         self.task = self.make_task(grad=cfg.algo.grad)
         self.policy = build_policy(cfg, self.task)
-        self.evaluator = Evaluator(cfg.eval, self.make_task)
+        self.evaluator = Evaluator(cfg.eval, self.make_task, compile=bool(cfg.compile))
         self.writer = None
         self.curve: list[dict[str, float]] = []
         self.iteration = 0
@@ -424,10 +425,11 @@ class Run:
     def _pretrain(self) -> None:
         from quadtorch.algorithms.pretrain import pretrain_policy
         pc = self.cfg.pretrain
-        data_task = self.make_task(num_envs=int(pc.envs), grad="none", seed=int(self.cfg.seed) + 1)
+        data_task = self.make_task(num_envs=int(pc.envs), grad="none")
         g = torch.Generator(device=self.task.device).manual_seed(int(self.cfg.seed) + 2)
-        res = pretrain_policy(self.policy, data_task, pc, generator=g, log=self.log,
-                              progress=bool(self.cfg.progress))
+        res = pretrain_policy(self.policy, data_task, pc, generator=g,
+                              episodes=episode_generator(data_task, int(self.cfg.seed) + 1),
+                              compile=bool(self.cfg.compile), log=self.log, progress=bool(self.cfg.progress))
         self.pretrain_info.update({"pretrain_initial_loss": res.initial_loss, "pretrain_final_loss": res.final_loss,
                                    "pretrain_dataset": res.dataset_size,
                                    "pretrain_time_s": res.collect_time_s + res.train_time_s})
@@ -459,11 +461,8 @@ class Run:
                          "teacher_time_s": round(time.perf_counter() - t0, 3)})
         else:
             path = Path(str(tc.policy))
-        opts = {} if dc.get("compile") is None else {"compile": bool(dc.compile)}
-        if dc.get("episode_steps") is not None:
-            opts["episode_steps"] = int(dc.episode_steps)
-        task = self.make_task(num_envs=int(dc.num_envs), grad="none", seed=int(self.cfg.seed) + 4, init=str(dc.init),
-                              **opts)
+        opts = {} if dc.get("episode_steps") is None else {"episode_steps": int(dc.episode_steps)}
+        task = self.make_task(num_envs=int(dc.num_envs), grad="none", init=str(dc.init), **opts)
         teacher_fn = load_teacher(path, task)
 
         def on_round(rec) -> None:
@@ -487,8 +486,10 @@ class Run:
             self.bar = tqdm(total=int(dc.rounds), desc="distill", dynamic_ncols=True)
         g = torch.Generator(device=task.device).manual_seed(int(self.cfg.seed) + 5)
         t1 = time.perf_counter()
+        compile_ = bool(self.cfg.compile if dc.get("compile") is None else dc.compile)
         history = dagger(task, self.policy, teacher_fn, int(dc.rounds), int(dc.epochs), int(dc.batch_size),
-                         float(dc.lr), generator=g, beta=float(dc.beta),
+                         float(dc.lr), generator=g, episodes=episode_generator(task, int(self.cfg.seed) + 4),
+                         compile=compile_, beta=float(dc.beta),
                          max_fit_pairs=None if dc.get("max_fit_pairs") is None else int(dc.max_fit_pairs),
                          lr_final=None if dc.get("lr_final") is None else float(dc.lr_final),
                          on_round=on_round)

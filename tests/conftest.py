@@ -14,6 +14,7 @@ import torch
 from quadtorch.config import as_container, compose_task, group_config, load_config
 from quadtorch.dynamics import QuadrotorParams, QuadState
 from quadtorch.tasks import HoverTask
+from quadtorch.tasks.runner import TaskEnv
 
 
 
@@ -49,12 +50,14 @@ def make_task(num_envs: int = 2, obs: str = "state", grad: str = "simple", dtype
               delay: float | None = None, randomize: bool = False, seed: int = 0,
               task_overrides: dict | None = None, quad_overrides: dict | None = None,
               cam_overrides: dict | None = None, device: str | torch.device = "cpu", compile: bool = False,
-              task: str = "hover") -> HoverTask:
-    """A task from the YAML configs through the library's one construction path (eager unless ``compile``)."""
+              task: str = "hover") -> TaskEnv:
+    """A task from the YAML configs through the library's one construction path, as a stateful batch
+    (:class:`~quadtorch.tasks.runner.TaskEnv`: ``.task`` is the pure task; eager unless ``compile``)."""
     extra = {} if delay is None else {"delay": delay}
-    return compose_task(task, obs, num_envs=num_envs, task_overrides=task_overrides, quad_overrides=quad_overrides,
-                        cam_overrides=cam_overrides, grad=grad, dtype=dtype, randomize=randomize, seed=seed,
-                        device=device, compile=compile, **extra)
+    pure = compose_task(task, obs, num_envs=num_envs, task_overrides=task_overrides, quad_overrides=quad_overrides,
+                        cam_overrides=cam_overrides, grad=grad, dtype=dtype, randomize=randomize, device=device,
+                        **extra)
+    return TaskEnv(pure, seed=seed, compile=compile)
 
 
 @pytest.fixture

@@ -170,10 +170,10 @@ def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path, fr
     torch.manual_seed(0)
     policy = MLPPolicy(task.obs_dim, [64, 48], task.u_hover, "relu", out_init_scale=0.5,
                        inputs=FeaturePoseInputs.from_task(task, geo), extra_inputs=EXTRA_INPUTS)
-    state = task.initial_state(task.generator, init="throw")
+    state = task.task.reset(task.generator, init="throw")
     hover = task.u_hover.expand(task.num_envs, 4)
     for _ in range(3):
-        state, _ = task.transition(state, hover, task.generator, auto_reset=False)
+        state, _ = task.task.step(state, hover, task.generator, auto_reset=False)
     raw = task.raw_observation(state).float()
     g = torch.Generator().manual_seed(1)
     x = torch.cat((raw, raw[:100] + 0.05 * torch.randn(100, raw.shape[1], generator=g)))

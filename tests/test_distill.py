@@ -21,22 +21,21 @@ def _teacher(task):
 
 
 def test_collect_labelled_shapes_and_teacher_labels():
-    task = make_task(3, obs="features", grad="none", task_overrides={"episode_steps": 4})
+    task = make_task(3, obs="features", grad="none", task_overrides={"episode_steps": 4}).task
     teacher = _teacher(task)
-    task.seed(7)
-    X, Y = collect_labelled(task, lambda o: task.u_hover.expand(o.shape[0], 4), teacher, actor_is_teacher=True)
+    X, Y = collect_labelled(task, lambda o: task.u_hover.expand(o.shape[0], 4), teacher, actor_is_teacher=True,
+                            episodes=torch.Generator().manual_seed(7))
     assert X.shape == (12, 82) and Y.shape == (12, 4)
-    task.seed(7)
-    task.reset()
-    assert torch.allclose(Y[:3], teacher(task.raw_state_observation(task.state)))   # same seed: same first states
+    first = task.reset(torch.Generator().manual_seed(7))
+    assert torch.allclose(Y[:3], teacher(task.raw_state_observation(first)))   # same seed: same first states
 
 
 def test_dagger_fits_the_teacher():
     torch.manual_seed(0)
-    task = make_task(16, obs="features", grad="none", task_overrides={"episode_steps": 10})
+    task = make_task(16, obs="features", grad="none", task_overrides={"episode_steps": 10}).task
     student = MLPPolicy(task.obs_dim, [64, 64], task.u_hover)
     teacher = _teacher(task)
-    X, Y = collect_labelled(task, student, teacher, actor_is_teacher=True)
+    X, Y = collect_labelled(task, student, teacher, actor_is_teacher=True, episodes=torch.Generator().manual_seed(0))
     with torch.no_grad():
         before = float(((task.scale_actions(student(X)) - task.scale_actions(Y)) ** 2).mean())
     hist = dagger(task, student, teacher, rounds=3, epochs=30, batch_size=64, lr=3e-3)

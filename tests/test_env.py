@@ -50,22 +50,22 @@ def test_partial_reset_mask_only_resets_those_envs():
     td = env.reset()
     for _ in range(3):
         td = step_mdp(env.step(_hover_td(env, td)))
-    p_before = env.task.state.quad.p.clone()
-    scale_before = env.task.state.drag_scale.clone()
-    assert env.task.state.t.tolist() == [3, 3, 3, 3]
+    p_before = env.batch.state.quad.p.clone()
+    scale_before = env.batch.state.drag_scale.clone()
+    assert env.batch.state.t.tolist() == [3, 3, 3, 3]
     mask = torch.tensor([True, False, True, False]).unsqueeze(-1)
     # only the reset signal (and the done flags of the running envs, as torchrl expects): a "p"/"R"
     # entry would be taken as a given reset state
     flags = {k: torch.zeros(4, 1, dtype=torch.bool) for k in ("done", "terminated", "truncated")}
     out = env.reset(TensorDict({"_reset": mask, **flags}, batch_size=[4]))
-    t = env.task.state.t.tolist()
+    t = env.batch.state.t.tolist()
     assert t == [0, 3, 0, 3]
-    p_after = env.task.state.quad.p
+    p_after = env.batch.state.quad.p
     assert torch.equal(p_after[[1, 3]], p_before[[1, 3]])
     assert not torch.equal(p_after[0], p_before[0]) and not torch.equal(p_after[2], p_before[2])
-    assert torch.equal(env.task.state.drag_scale[[1, 3]], scale_before[[1, 3]])
+    assert torch.equal(env.batch.state.drag_scale[[1, 3]], scale_before[[1, 3]])
     assert torch.equal(out["p"][[0, 2]], p_after[[0, 2]])
-    assert torch.equal(out["observation"][[0, 2]], env.task.observe(env.task.state)[[0, 2]])
+    assert torch.equal(out["observation"][[0, 2]], env.task.observe(env.batch.state)[[0, 2]])
     assert not out["done"].any()
 
 
@@ -77,15 +77,15 @@ def test_reset_with_given_state():
     v = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.0, -1.0]])
     td = env.reset(TensorDict({"p": p, "R": R, "v": v}, batch_size=[2]))
     assert torch.equal(td["p"], p) and torch.equal(td["R"], R) and torch.equal(td["v"], v)
-    assert torch.equal(env.task.state.quad.p, p)
+    assert torch.equal(env.batch.state.quad.p, p)
     assert torch.equal(td["omega"], torch.zeros(2, 3))
     assert torch.allclose(td["observation"][:, :3], 2 * (p - env.task.box_low) / (env.task.box_high - env.task.box_low) - 1)
     # partial reset with a given state only takes the masked rows
     td2 = env.reset(TensorDict({"p": p.flip(0), "R": R.flip(0), "_reset": torch.tensor([[False], [True]])},
                                batch_size=[2]))
-    assert torch.equal(env.task.state.quad.p, torch.stack((p[0], p[0])))
+    assert torch.equal(env.batch.state.quad.p, torch.stack((p[0], p[0])))
     assert torch.equal(td2["p"][1], p[0]) and torch.equal(td2["R"][1], R[0])
-    assert env.task.state.t.tolist() == [0, 0]
+    assert env.batch.state.t.tolist() == [0, 0]
 
 
 def _grad_of_rewards(grad: str, n_steps: int = 4, obs: str = "state", with_obs: bool = False):
@@ -163,14 +163,14 @@ def test_rollout_with_policy_module_and_auto_reset():
 def test_step_and_maybe_reset():
     env = _env(3, randomize=True)
     td = _hover_td(env)
-    env.task.state = env.task.state._replace(t=torch.tensor([149, 10, 149]))
+    env.batch.state = env.batch.state._replace(t=torch.tensor([149, 10, 149]))
     td, td_next = env.step_and_maybe_reset(td)
     assert td["next", "truncated"].squeeze(-1).tolist() == [True, False, True]
-    assert env.task.state.t.tolist() == [0, 11, 0]
+    assert env.batch.state.t.tolist() == [0, 11, 0]
     # rows 0 and 2 were reset to fresh draws; row 1 continues from the step's result
     assert torch.equal(td_next["p"][1], td["next", "p"][1])
     assert not torch.allclose(td_next["p"][0], td["next", "p"][0])
-    assert torch.equal(td_next["p"], env.task.state.quad.p)
+    assert torch.equal(td_next["p"], env.batch.state.quad.p)
     assert not td_next["done"].any()
 
 
@@ -222,7 +222,7 @@ def test_non_finite_action_raises(bad):
 def test_wrong_action_shape_raises():
     env = _env(2)
     with pytest.raises(ValueError, match="action"):
-        env.task.step(torch.zeros(2, 5))
+        env.batch.step(torch.zeros(2, 5))
 
 
 @pytest.mark.parametrize("kwargs,key", [(dict(obs="rgb"), "obs"), (dict(grad="exact"), "grad"),

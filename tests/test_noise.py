@@ -13,9 +13,9 @@ N = 4000
 
 def _one_step(noise: dict, obs: str = "state", seed: int = 0, n: int = N):
     task = make_task(num_envs=n, obs=obs, task_overrides={"noise": noise}, seed=seed)
-    s0 = task.initial_state(torch.Generator().manual_seed(1))
+    s0 = task.task.reset(torch.Generator().manual_seed(1))
     u = task.u_hover.expand(n, 4).clone()
-    s1, out = task.transition(s0, u, torch.Generator().manual_seed(seed), auto_reset=False)
+    s1, out = task.task.step(s0, u, torch.Generator().manual_seed(seed), auto_reset=False)
     return task, s1, out
 
 
@@ -70,7 +70,7 @@ def test_noise_off_draws_nothing_and_noise_on_needs_a_generator():
     assert torch.equal(task.generator.get_state(), rng) and task.state.obs_noise.shape == (3, 0)
     noisy = make_task(num_envs=3, task_overrides={"noise": {"position": 0.01}})
     with pytest.raises(ValueError, match="generator"):
-        noisy.transition(noisy.state, noisy.u_hover.expand(3, 4).clone())
+        noisy.task.step(noisy.state, noisy.u_hover.expand(3, 4).clone())
 
 
 @pytest.mark.parametrize("change,key", [
@@ -90,11 +90,11 @@ def test_the_feature_gate_holds_lost_and_jumping_readings():
     gate = {"hold": True, "max_jump": 0.3}
     noise = {"dropout": 0.2, "dropout_value": -1.0, "outlier": 0.2}
     task = make_task(num_envs=n, obs="features", task_overrides={"noise": noise, "feature_gate": gate})
-    s0 = task.initial_state(torch.Generator().manual_seed(1))
-    s1, _ = task.transition(s0, task.u_hover.expand(n, 4).clone(), torch.Generator().manual_seed(2), auto_reset=False)
+    s0 = task.task.reset(torch.Generator().manual_seed(1))
+    s1, _ = task.task.step(s0, task.u_hover.expand(n, 4).clone(), torch.Generator().manual_seed(2), auto_reset=False)
     # the same step without the gate: what the detector measured
     raw = make_task(num_envs=n, obs="features", task_overrides={"noise": noise})
-    m1, _ = raw.transition(s0, raw.u_hover.expand(n, 4).clone(), torch.Generator().manual_seed(2), auto_reset=False)
+    m1, _ = raw.task.step(s0, raw.u_hover.expand(n, 4).clone(), torch.Generator().manual_seed(2), auto_reset=False)
     new, prev, gated = m1.features[:, 0], m1.features[:, 1], s1.features[:, 0]
     bad = (new == -1.0).all(-1) | ((new - prev).abs().amax(-1) > 0.3)
     assert 0.2 < bad.float().mean() < 0.45                       # every loss, most outliers

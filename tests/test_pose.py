@@ -43,7 +43,7 @@ def test_smallest_eigenvector_matches_eigh():
 @pytest.mark.parametrize("init", ["default", "throw"])
 def test_pose_is_recovered_from_the_features(init):
     task = _task64(1000)
-    q = task.initial_state(task.generator, init=init).quad
+    q = task.task.reset(task.generator, init=init).quad
     obs, _ = task.camera.observe(task.feature_points, q.p, q.R)
     X = task.camera.world_to_camera(task.feature_points, q.p, q.R)
     # every feature in front of the double-sphere cone (where the projection is one-to-one)
@@ -56,7 +56,7 @@ def test_pose_is_recovered_from_the_features(init):
 
 def test_pose_gradient_matches_finite_differences():
     task = _task64(3)
-    q = task.initial_state(task.generator).quad
+    q = task.task.reset(task.generator).quad
     obs, _ = task.camera.observe(task.feature_points, q.p, q.R)
     b = camera_unproject(task.camera, obs).detach().requires_grad_(True)
 
@@ -74,10 +74,10 @@ def _layer_task(n=256, **kw):
 
 def test_layer_gives_the_state_observation_the_features_imply():
     task, layer = _layer_task()
-    state = task.initial_state(task.generator, init="default")
+    state = task.task.reset(task.generator, init="default")
     hover = task.u_hover.expand(task.num_envs, 4)
     for _ in range(3):                                 # three frames in the history
-        state, _ = task.transition(state, hover, task.generator, auto_reset=False)
+        state, _ = task.task.step(state, hover, task.generator, auto_reset=False)
     obs = task.observe(state)
     x = layer(obs)
     assert x.shape == (task.num_envs, task.obs_dim + EXTRA_INPUTS)
@@ -94,7 +94,7 @@ def test_layer_gives_the_state_observation_the_features_imply():
 
 def test_layer_flags_a_frame_it_cannot_explain():
     task, layer = _layer_task(4)
-    state = task.initial_state(task.generator, init="default")
+    state = task.task.reset(task.generator, init="default")
     obs = task.observe(state)
     assert torch.all(layer(obs)[:, -1] == 1.0)
     raw = task.raw_observation(state).clone()
@@ -106,7 +106,7 @@ def test_layer_flags_a_frame_it_cannot_explain():
 
 def test_first_step_velocity_is_zero_and_layer_scripts():
     task, layer = _layer_task(8)
-    obs = task.observe(task.initial_state(task.generator))   # every frame a copy of the first
+    obs = task.observe(task.task.reset(task.generator))   # every frame a copy of the first
     x = layer(obs)
     assert (x[:, task.obs_dim + 12:task.obs_dim + 15]).abs().max() < 1e-4
     scripted = torch.jit.script(layer)
@@ -116,9 +116,9 @@ def test_first_step_velocity_is_zero_and_layer_scripts():
 
 def test_two_frames_give_the_first_order_velocity():
     task = make_task(64, obs="features", randomize=True, seed=0)
-    state = task.initial_state(task.generator, init="default")
+    state = task.task.reset(task.generator, init="default")
     for _ in range(2):
-        state, _ = task.transition(state, task.u_hover.expand(64, 4), task.generator, auto_reset=False)
+        state, _ = task.task.step(state, task.u_hover.expand(64, 4), task.generator, auto_reset=False)
     obs = task.observe(state)
     two, three = FeaturePoseInputs.from_task(task, {**GEO, "frames": 2})(obs), FeaturePoseInputs.from_task(task, GEO)(obs)
     ok = (two[:, -1] == 1.0) & (three[:, -1] == 1.0)

@@ -55,7 +55,7 @@ def test_initial_distribution_and_act_bounds():
     algo = _algo()
     task = algo.task
     assert float(algo.gaussian.std().detach().mean()) == pytest.approx(0.5, abs=1e-6)
-    obs = task.observe(task.state)
+    obs = task.observe(algo.batch.state)
     # untrained: the mean starts near hover
     assert torch.allclose(algo.act(obs), task.u_hover.expand(N, 4), atol=2.0)
     # extreme observations still give actions inside the bounds
@@ -77,7 +77,7 @@ def test_deterministic_given_seed_and_warmup_changes_nothing():
     a = _algo()
     ma = a.train_iteration(0)
     b = _algo()
-    b.task._compiled = True          # take the warmup path of compile=true, eagerly (tests never compile)
+    b.batch.stepper.compiled = True  # take the warmup path of compile=true, eagerly (tests never compile)
     b.warmup()
     mb = b.train_iteration(0)
     assert ma == mb
@@ -91,8 +91,9 @@ def test_export_policy(tmp_path):
     task = algo.task
     path = export_policy(algo.policy, task, str(tmp_path / "policy.pt"))
     loaded = torch.jit.load(path)
-    raw = task.raw_observation(task.state)
-    assert torch.allclose(loaded(raw), algo.act(task.observe(task.state)), atol=1e-5)
+    state = algo.batch.state
+    raw = task.raw_observation(state)
+    assert torch.allclose(loaded(raw), algo.act(task.observe(state)), atol=1e-5)
 
 
 def test_state_dict_round_trip():

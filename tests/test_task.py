@@ -9,6 +9,7 @@ import torch
 from conftest import ds_project_ref, huber_ref, load_group, make_task, reward_rate_ref, rot_z, world_to_camera_ref
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.tasks import HoverReward, HoverTask, huber_norm
+from quadtorch.tasks.runner import Stepper, episode_generator
 from quadtorch.utils.rotations import matrix_to_euler_zyx
 
 F64 = torch.float64
@@ -498,7 +499,7 @@ def test_wrong_action_shape_or_dtype_raises():
     (dict(dtype=torch.float16), "dtype"),
 ])
 def test_invalid_task_arguments(kwargs, key):
-    args = dict(num_envs=2, obs="state", grad="simple", delay=0.03, compile=False)
+    args = dict(num_envs=2, obs="state", grad="simple", delay=0.03)
     args.update(kwargs)
     with pytest.raises(ConfigError) as e:
         HoverTask(load_group("task", "hover"), load_group("quadrotor", "example"), load_group("camera", "example"),
@@ -524,7 +525,7 @@ def test_invalid_configs_name_the_key(group, change, key):
     quad_cfg = load_group("quadrotor", "example")
     (task_cfg if group == "task" else quad_cfg).update(change)
     with pytest.raises(ConfigError) as e:
-        HoverTask(task_cfg, quad_cfg, load_group("camera", "example"), 2, delay=0.03, compile=False)
+        HoverTask(task_cfg, quad_cfg, load_group("camera", "example"), 2, delay=0.03)
     assert e.value.key == key
     assert str(e.value).startswith(key)
 
@@ -584,45 +585,72 @@ def _states_equal(a, b) -> bool:
     return all(same)
 
 
+def test_the_task_holds_no_state_and_reset_and_step_change_nothing_in_it():
+    env = make_task(num_envs=3, obs="features", randomize=True)
+    task = env.task
+    assert not any(hasattr(task, k) for k in ("state", "generator", "compiled"))
+    before = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in vars(task).items()}
+    s = task.reset(torch.Generator().manual_seed(0))
+    for _ in range(3):
+        s, _ = task.step(s, task.u_hover.expand(3, 4).clone(), torch.Generator().manual_seed(1))
+    assert set(vars(task)) == set(before)
+    for k, v in vars(task).items():
+        assert torch.equal(v, before[k]) if isinstance(v, torch.Tensor) else v is before[k], k
+    # the stateful batch forwards the task's attributes, and its stepper is the task's step
+    assert env.obs_dim == task.obs_dim and env.u_hover is task.u_hover and not env.compiled
+    s0 = task.reset(torch.Generator().manual_seed(2))
+    a, out_a = Stepper(task).step(s0, task.u_hover.expand(3, 4).clone(), torch.Generator().manual_seed(4))
+    b, out_b = task.step(s0, task.u_hover.expand(3, 4).clone(), torch.Generator().manual_seed(4))
+    assert _states_equal(a, b) and torch.equal(out_a.obs, out_b.obs)
+
+
+def test_episode_generator_starts_where_a_stateful_batch_stands():
+    """A loop's generator (BPTT, DAgger, pretraining) continues the stream a :class:`TaskEnv` of the same
+    seed continues after its first reset: seeded runs keep their episodes."""
+    env = make_task(num_envs=5, randomize=True, seed=11)
+    g = episode_generator(env.task, 11)
+    assert torch.equal(g.get_state(), env.generator.get_state())
+
+
 def test_initial_state_is_pure_and_seeded_by_its_generator():
     task = make_task(num_envs=4, randomize=True)
     before, rng = task.state, task.generator.get_state()
-    a = task.initial_state(torch.Generator().manual_seed(3))
-    b = task.initial_state(torch.Generator().manual_seed(3), init="throw")
-    c = task.initial_state(torch.Generator().manual_seed(3), n=7)
+    a = task.task.reset(torch.Generator().manual_seed(3))
+    b = task.task.reset(torch.Generator().manual_seed(3), init="throw")
+    c = task.task.reset(torch.Generator().manual_seed(3), n=7)
     assert task.state is before and torch.equal(task.generator.get_state(), rng)
-    assert _states_equal(a, task.initial_state(torch.Generator().manual_seed(3)))
+    assert _states_equal(a, task.task.reset(torch.Generator().manual_seed(3)))
     assert not torch.equal(a.quad.v, b.quad.v)
     assert c.quad.p.shape == (7, 3)
     with pytest.raises(ConfigError, match="init"):
-        task.initial_state(torch.Generator(), init="sideways")
+        task.task.reset(torch.Generator(), init="sideways")
 
 
 def test_transition_is_pure_and_matches_the_stateful_step():
     task = make_task(num_envs=3)
-    s0 = task.initial_state(torch.Generator().manual_seed(1))
+    s0 = task.task.reset(torch.Generator().manual_seed(1))
     u = task.u_hover.expand(3, 4).clone() + 0.1
-    s1, out = task.transition(s0, u)                       # no generator: no reset
+    s1, out = task.task.step(s0, u)                       # no generator: no reset
     assert task.state is not s1 and int(s1.t.max()) == 1
     task.reset(state=s0)
     ref = task.step(u, auto_reset=False)
     assert _states_equal(task.state, s1)
     assert torch.equal(ref.obs, out.obs) and torch.equal(ref.reward, out.reward)
     with pytest.raises(ValueError, match="action"):
-        task.transition(s0, u[:2])
+        task.task.step(s0, u[:2])
 
 
 def test_transition_auto_resets_from_the_given_generator_only():
     task = make_task(num_envs=2, task_overrides={"episode_steps": 2})
-    s0, _ = task.transition(task.initial_state(torch.Generator().manual_seed(1)), task.u_hover.expand(2, 4).clone())
+    s0, _ = task.task.step(task.task.reset(torch.Generator().manual_seed(1)), task.u_hover.expand(2, 4).clone())
     u = task.u_hover.expand(2, 4).clone()
     rng = task.generator.get_state()
-    s1, out = task.transition(s0, u, torch.Generator().manual_seed(9))
+    s1, out = task.task.step(s0, u, torch.Generator().manual_seed(9))
     assert bool(out.truncated.all()) and int(s1.t.max()) == 0      # every episode ended and restarted
-    s1b, _ = task.transition(s0, u, torch.Generator().manual_seed(9))
+    s1b, _ = task.task.step(s0, u, torch.Generator().manual_seed(9))
     assert _states_equal(s1, s1b)
     assert torch.equal(task.generator.get_state(), rng)              # the task's own stream untouched
-    s2, _ = task.transition(s0, u)
+    s2, _ = task.task.step(s0, u)
     assert int(s2.t.min()) == 2                                      # without one: left where it ended
 
 
@@ -633,11 +661,12 @@ def test_bptt_holds_its_own_state_and_generator():
 
     cfg = load_config(["algo=bptt", "obs=features", "compile=false", "num_envs=3", "algo.window=2",
                        "task.episode_steps=4", "policy.hidden=[8]"])
-    task = make_task(num_envs=3, obs="features", grad="lagged")
+    env = make_task(num_envs=3, obs="features", grad="lagged")
+    task = env.task
     algo = BPTT(cfg, task, build_policy(cfg, task))
-    state, rng = task.state, task.generator.get_state()
+    state, rng = env.state, env.generator.get_state()
     algo.train_iteration(0)
-    assert task.state is state and torch.equal(task.generator.get_state(), rng)
+    assert env.state is state and torch.equal(env.generator.get_state(), rng)
     assert int(algo.state.t.max()) == 2
     snap = algo.state_dict()
     assert "task_state" in snap                       # the next window continues these episodes
@@ -649,9 +678,9 @@ def test_rate_limits_are_the_vehicles_and_old_configs_still_load():
     task_cfg, quad_cfg = load_group("task", "hover"), load_group("quadrotor", "example")
     assert "action" not in task_cfg
     quad_cfg["rate_limits"] = [3.0, 2.0, 1.0]
-    task = HoverTask(task_cfg, quad_cfg, None, 2, delay=0.03, compile=False)
+    task = HoverTask(task_cfg, quad_cfg, None, 2, delay=0.03)
     assert task.action_high[1:].tolist() == [3.0, 2.0, 1.0] and task.action_low[1:].tolist() == [-3.0, -2.0, -1.0]
     del quad_cfg["rate_limits"]                        # a config stored by an earlier version
     task_cfg["action"] = {"rate_limits": [6.0, 6.0, 4.0]}
-    old = HoverTask(task_cfg, quad_cfg, None, 2, delay=0.03, compile=False)
+    old = HoverTask(task_cfg, quad_cfg, None, 2, delay=0.03)
     assert old.action_high[1:].tolist() == [6.0, 6.0, 4.0]

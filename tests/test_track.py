@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from quadtorch.config import compose_task, load_config, make_task
+from quadtorch.config import compose_task, load_config, make_env, make_task
+from quadtorch.tasks.runner import TaskEnv
 from quadtorch.errors import ConfigError
 from quadtorch.evaluation import Evaluator
 from quadtorch.tasks import HoverTask, TrackTask, task_class, task_names
@@ -98,13 +99,13 @@ def test_bad_references_are_refused_by_name(over, key):
     cfg = {k: v for k, v in load_config(["task=track"]).task.reference.items()}
     cfg.update(over)
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        compose_task("track", task_overrides={"reference": cfg}, num_envs=2, compile=False)
+        compose_task("track", task_overrides={"reference": cfg}, num_envs=2)
 
 
 # ---------------------------------------------------------------------------------- the task
 def _track(obs="state", ref="figure8", n=8, **kw):
-    return compose_task("track", obs, num_envs=n, overrides=[f"task/reference={ref}"], dtype=torch.float64,
-                        randomize=False, compile=False, **kw)
+    return TaskEnv(compose_task("track", obs, num_envs=n, overrides=[f"task/reference={ref}"], dtype=torch.float64,
+                                randomize=False, **kw))
 
 
 @pytest.mark.parametrize("ref", ["figure8", "circle", "waypoints"])
@@ -194,7 +195,7 @@ def test_train_py_task_track_end_to_end(tmp_path, obs):
     for key in ("tracking_rmse", "tracking_share", "tracking_rmse_10s", "tracking_share_10s"):
         assert math.isfinite(summary[key]), key
     exported = torch.jit.load(str(tmp_path / "policy.pt"))
-    task = make_task(cfg, num_envs=4, grad="none")
+    task = make_env(cfg, num_envs=4, grad="none")
     with torch.no_grad():
         assert exported(task.raw_observation(task.state)).shape == (4, 4)
 

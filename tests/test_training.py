@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from quadtorch.config import load_config, make_task
+from quadtorch.config import load_config, make_env, make_task
+from quadtorch.tasks.runner import TaskEnv
 from quadtorch.errors import ConfigError
 from quadtorch.training import Run, validate_config
 
@@ -60,7 +61,7 @@ def test_bptt_short_run_learns_and_writes_outputs(tmp_path):
     assert video.encoded_image_string[:6] in (b"GIF89a", b"GIF87a") and video.step == summary["env_steps"]
     # the exported controller flies from raw observations with its scaling inside
     exported = torch.jit.load(str(tmp_path / "policy.pt"))
-    task = make_task(cfg, num_envs=4, grad="none")
+    task = make_env(cfg, num_envs=4, grad="none")
     raw = task.raw_observation(task.state)
     with torch.no_grad():
         u_exp = exported(raw)
@@ -73,8 +74,7 @@ def test_exported_policy_matches_trained_policy(tmp_path):
     run = Run(cfg, tmp_path)
     run.train()
     exported = torch.jit.load(str(tmp_path / "policy.pt"))
-    task = run.task
-    task.reset()
+    task = TaskEnv(run.task)
     with torch.no_grad():
         expected = task.clip_action(run.policy(task.observe(task.state)))
         got = exported(task.raw_observation(task.state))
@@ -138,7 +138,7 @@ def test_every_config_combination_composes(algo, obs, quad):
     cfg = load_config([f"algo={algo}", f"obs={obs}", f"quadrotor={quad}", "compile=false"])
     validate_config(cfg)
     assert cfg.algo.name == algo and cfg.obs.type == obs
-    task = make_task(cfg, num_envs=2, grad="none")
+    task = make_env(cfg, num_envs=2, grad="none")
     assert task.obs_dim == (27 if obs == "state" else 82)
     task.step(task.u_hover.expand(2, 4).contiguous())
 
@@ -199,7 +199,7 @@ def test_exported_feature_policy_applies_the_history_mix(tmp_path, history):
     from quadtorch.policies import MLPPolicy, export_policy
 
     cfg = load_config(["obs=features", "compile=false", f"task.feature_history={history}"])
-    task = make_task(cfg, num_envs=3, grad="none")
+    task = make_env(cfg, num_envs=3, grad="none")
     torch.manual_seed(0)
     policy = MLPPolicy(task.obs_dim, [32], task.u_hover, out_init_scale=1.0)
     exported = torch.jit.load(export_policy(policy, task, str(tmp_path / "p.pt")))

@@ -184,7 +184,7 @@ def test_drawn_delay_acts_in_the_task():
     up[:, 0] += 5.0
     vz = []
     for _ in range(4):
-        state, _ = task.transition(state, up, auto_reset=False)
+        state, _ = task.task.step(state, up, auto_reset=False)
         vz.append(state.quad.v[:, 2].clone())
     # the 20 ms vehicle feels the push from the second step on, the 60 ms one only from the fourth
     assert vz[0][0].abs() < 1e-3 and vz[1][0] > 0.01

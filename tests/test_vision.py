@@ -91,7 +91,7 @@ def test_default_recipe_ends_with_the_distilled_policy_and_its_geometric_layer(t
     assert exported.obs_scale.numel() == 82
     assert (tmp_path / "run" / "checkpoint.pt").stat().st_size > 0     # evaluate and sweep read it
     task = make_task(cfg, num_envs=16, grad="none")
-    state = task.initial_state(task.generator, init="throw")
+    state = task.reset(torch.Generator().manual_seed(0), init="throw")
     obs = task.observe(state)
     with torch.no_grad():                  # the file reads the raw observation of the contract
         torch.testing.assert_close(exported(task.raw_observation(state)),

@@ -13,9 +13,9 @@ from quadtorch.tasks.wind import Wind
 
 def _hover_step(wind: dict, grad: str = "none", n: int = 8, seed: int = 1):
     task = make_task(num_envs=n, grad=grad, task_overrides={"wind": wind})
-    s0 = task.initial_state(torch.Generator().manual_seed(seed))
+    s0 = task.task.reset(torch.Generator().manual_seed(seed))
     u = task.u_hover.expand(n, 4).clone()
-    s1, out = task.transition(s0, u, torch.Generator().manual_seed(2), auto_reset=False)
+    s1, out = task.task.step(s0, u, torch.Generator().manual_seed(2), auto_reset=False)
     return task, s0, s1
 
 
@@ -31,8 +31,8 @@ def test_constant_force_accelerates_the_vehicle_by_f_over_m():
 def test_no_wind_is_bit_identical_to_a_config_without_it():
     _, _, a = _hover_step({"force_std": 0.0, "gust_std": 0.0})
     task = make_task(num_envs=8, grad="none")
-    s0 = task.initial_state(torch.Generator().manual_seed(1))
-    b, _ = task.transition(s0, task.u_hover.expand(8, 4).clone(), torch.Generator().manual_seed(2), auto_reset=False)
+    s0 = task.task.reset(torch.Generator().manual_seed(1))
+    b, _ = task.task.step(s0, task.u_hover.expand(8, 4).clone(), torch.Generator().manual_seed(2), auto_reset=False)
     assert torch.equal(a.quad.p, b.quad.p) and torch.equal(a.quad.v, b.quad.v) and a.wind.shape == (8, 0)
 
 
@@ -56,17 +56,17 @@ def test_gusts_are_seeded_and_need_a_generator():
     assert torch.equal(a.wind, b.wind) and torch.equal(a.quad.v, b.quad.v)
     task = make_task(num_envs=2, task_overrides={"wind": {"gust_std": 0.2}})
     with pytest.raises(ValueError, match="generator"):
-        task.transition(task.state, task.u_hover.expand(2, 4).clone())
+        task.task.step(task.state, task.u_hover.expand(2, 4).clone())
 
 
 @pytest.mark.parametrize("grad", ["simple", "lagged"])
 def test_surrogate_forward_equals_the_full_model_with_wind_and_gradients_flow(grad):
     _, _, full = _hover_step({"force_std": 0.3, "gust_std": 0.1}, grad="none")
     task = make_task(num_envs=8, grad=grad, task_overrides={"wind": {"force_std": 0.3, "gust_std": 0.1}})
-    s0 = task.initial_state(torch.Generator().manual_seed(1))
+    s0 = task.task.reset(torch.Generator().manual_seed(1))
     v0 = s0.quad.v.clone().requires_grad_(True)
     s0 = s0._replace(quad=s0.quad._replace(v=v0))
-    s1, out = task.transition(s0, task.u_hover.expand(8, 4).clone(), torch.Generator().manual_seed(2),
+    s1, out = task.task.step(s0, task.u_hover.expand(8, 4).clone(), torch.Generator().manual_seed(2),
                               auto_reset=False)
     assert torch.equal(s1.quad.p.detach(), full.quad.p) and torch.equal(s1.quad.v.detach(), full.quad.v)
     (g,) = torch.autograd.grad(out.reward.sum() + s1.quad.p.sum(), v0)
@@ -86,6 +86,6 @@ def test_bad_wind_settings_name_the_key(change, key):
 
 def test_the_tracking_task_flies_in_wind_too():
     task = make_task(num_envs=4, task="track", task_overrides={"wind": {"force_std": 0.2, "gust_std": 0.1}})
-    s0 = task.initial_state(torch.Generator().manual_seed(1))
-    s1, out = task.transition(s0, task.u_hover.expand(4, 4).clone(), torch.Generator().manual_seed(2))
+    s0 = task.task.reset(torch.Generator().manual_seed(1))
+    s1, out = task.task.step(s0, task.u_hover.expand(4, 4).clone(), torch.Generator().manual_seed(2))
     assert s1.wind.shape == (4, 6) and torch.isfinite(out.obs).all()

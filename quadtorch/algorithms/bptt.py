@@ -12,6 +12,7 @@ from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state
+from quadtorch.tasks.runner import Stepper, episode_generator
 
 
 def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key: str = "algo.lr_schedule"):
@@ -85,8 +86,9 @@ class BPTT:
         self.boundary_margin = float(b.get("margin", 0.0))
         if self.boundary_weight < 0 or (self.boundary_weight > 0 and not self.boundary_margin > 0):
             raise ConfigError("algo.boundary", f"weight must be >= 0 and margin > 0, got {dict(b)}")
-        self.generator = torch.Generator(device=task.device)
-        self.generator.set_state(task.generator.get_state())
+        # this loop's own: the compiled step (``compile``) and the episodes' generator (``seed``)
+        self.stepper = Stepper(task, compile=bool(cfg.compile))
+        self.generator = episode_generator(task, int(cfg.seed))
         self.state: TaskState | None = None       # the episodes in flight (None: start fresh ones)
 
     # ------------------------------------------------------------------
@@ -113,12 +115,12 @@ class BPTT:
         if self._continues_episodes:
             state = detach_state(self.state)
         else:
-            state = task.initial_state(self.generator)
+            state = self.stepper.reset(self.generator)
         obs = task.observe(state)
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
         alive = torch.ones(task.num_envs, dtype=torch.bool, device=task.device)
         for _ in range(self.window if steps is None else steps):
-            state, out = task.transition(state, policy(obs), self.generator, grad)   # auto-reset from ours
+            state, out = self.stepper.step(state, policy(obs), self.generator, grad)   # auto-reset from ours
             r = out.reward
             if self.boundary_weight > 0:
                 r = r - self.boundary_cost(out.next_quad.p)

@@ -27,6 +27,7 @@ from torch import Tensor, nn
 from quadtorch.algorithms.supervised import fit_epochs
 from quadtorch.errors import ConfigError
 from quadtorch.tasks import HoverTask, TaskState
+from quadtorch.tasks.runner import Stepper, episode_generator
 
 
 @dataclass
@@ -47,7 +48,8 @@ def load_teacher(path: str | Path, task: HoverTask, key: str = "teacher.policy")
     if not path.is_file():
         raise ConfigError(key, f"no exported policy at {str(path)!r} (train one with `python train.py`)")
     teacher = torch.jit.load(str(path), map_location=str(task.device))
-    n, state_dim = int(teacher.obs_scale.numel()), task.raw_state_observation(task.state).shape[1]
+    probe = task.reset(torch.Generator(device=task.device).manual_seed(0), n=1)
+    n, state_dim = int(teacher.obs_scale.numel()), task.raw_state_observation(probe).shape[1]
     if n != state_dim:
         raise ConfigError(key, f"{str(path)!r} takes {n} observation values; a state policy takes {state_dim}")
     return lambda raw: teacher(raw.to(torch.float32)).to(task.dtype)
@@ -61,19 +63,20 @@ def state_labels(state: TaskState, goal: Tensor) -> Tensor:
 
 @torch.no_grad()
 def collect_labelled(task: HoverTask, actor: Callable[[Tensor], Tensor], teacher: Callable[[Tensor], Tensor],
-                     actor_is_teacher: bool | float, generator: torch.Generator | None = None,
-                     with_state: bool = False, episodes: torch.Generator | None = None) -> tuple[Tensor, ...]:
+                     actor_is_teacher: bool | float, episodes: torch.Generator,
+                     generator: torch.Generator | None = None, with_state: bool = False,
+                     stepper: Stepper | None = None) -> tuple[Tensor, ...]:
     """One episode of every environment flown by the teacher or by ``actor`` (the student, on the
     task's observation); returns the observations and the teacher's actions at the visited states
     (and, ``with_state``, the :func:`state_labels` there). Runs on the task's pure interface
-    (``initial_state`` / ``transition``); the task object is not changed.
+    (``reset`` / ``step``, through ``stepper`` when given: a compiled one).
 
     ``actor_is_teacher`` is a bool, or the probability that an environment is flown by the teacher
     for the whole episode (drawn per environment from ``generator``). ``episodes``: the generator of
-    the initial states, auto-resets and noise (default: the task's own, the stream the documented
-    DAgger runs used)."""
-    rng = task.generator if episodes is None else episodes
-    state = task.initial_state(rng)
+    the initial states, auto-resets and noise."""
+    rng = episodes
+    step = Stepper(task) if stepper is None else stepper
+    state = step.reset(rng)
     n = task.num_envs
     if isinstance(actor_is_teacher, bool):
         by_teacher = torch.full((n, 1), actor_is_teacher, device=task.device)
@@ -89,7 +92,7 @@ def collect_labelled(task: HoverTask, actor: Callable[[Tensor], Tensor], teacher
         if with_state:
             ss.append(state_labels(state, task.goal))
         u = torch.where(by_teacher, u_teacher, actor(obs))
-        state, out = task.transition(state, u, rng, auto_reset=True)
+        state, out = step.step(state, u, rng, auto_reset=True)
         obs = out.obs
     if with_state:
         return torch.cat(xs), torch.cat(ys), torch.cat(ss)
@@ -98,6 +101,7 @@ def collect_labelled(task: HoverTask, actor: Callable[[Tensor], Tensor], teacher
 
 def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tensor], rounds: int, epochs: int,
            batch_size: int, lr: float, generator: torch.Generator | None = None,
+           episodes: torch.Generator | None = None, compile: bool = False,
            evaluate: Callable[[nn.Module], dict] | None = None,
            log: Callable[[str, float, int], None] | None = None, beta: float = 0.0,
            max_fit_pairs: int | None = None, lr_final: float | None = None, state_weight: float = 0.0,
@@ -115,6 +119,9 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
         state_weight: weight of an auxiliary loss, the mean squared error of a linear head on the
             student's last hidden layer regressing the privileged state (:func:`state_labels`);
             the head is discarded afterwards (0: none). Needs an :class:`MLPPolicy` student.
+        generator: the fit's random numbers (batches, the teacher's share of the episodes);
+            ``episodes``: those of the episodes (default: seed 0, :func:`episode_generator`);
+            ``compile``: the collection's step through ``torch.compile``.
         evaluate: called with the student after every round; its metrics are kept in the round's
             record. ``on_round`` is called with each finished record (curves, checkpoints).
     """
@@ -127,6 +134,8 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
     if max_fit_pairs is not None and max_fit_pairs < 1:
         raise ConfigError("distill.max_fit_pairs", f"must be positive or null, got {max_fit_pairs}")
     g = generator if generator is not None else torch.Generator(device=task.device).manual_seed(0)
+    episodes = episode_generator(task, 0) if episodes is None else episodes
+    stepper = Stepper(task, compile=compile)
     # A fixed input layer (no parameters: the features' geometric pose layer) is applied once as
     # the pairs are collected; the fit then passes them through the learned layers only.
     inputs = getattr(student, "inputs", None)
@@ -146,7 +155,8 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
                 group["lr"] = lr_final + (lr - lr_final) * 0.5 * (1.0 + math.cos(math.pi * r / (rounds - 1)))
         student.eval()
         by_teacher = True if r == 0 else (beta ** r if beta > 0 else False)
-        Xn, Yn, *Sn = collect_labelled(task, student, teacher, by_teacher, generator=g, with_state=aux is not None)
+        Xn, Yn, *Sn = collect_labelled(task, student, teacher, by_teacher, episodes, generator=g,
+                                       with_state=aux is not None, stepper=stepper)
         Yn = task.scale_actions(Yn)
         if inputs is not None:
             with torch.no_grad():

@@ -193,7 +193,9 @@ class PPO:
         out_init_scale = float(cfg.policy.get("out_init_scale", 0.01))
 
         # ---------------------------------------------------------------- env
-        self.env = TransformedEnv(QuadrotorHoverEnv(task=task), RewardSum())
+        base = QuadrotorHoverEnv(task=task, seed=int(cfg.seed), compile=bool(cfg.compile))
+        self.batch = base.batch                 # the episodes in flight and their generator
+        self.env = TransformedEnv(base, RewardSum())
         dev = dict(device=task.device, dtype=task.dtype)
         low, high = task.action_low, task.action_high
 
@@ -246,17 +248,17 @@ class PPO:
         return self.policy(obs)
 
     def warmup(self) -> None:
-        """With ``compile=True``: trigger the compilation of the task's step and reset sampling on a
-        hover command, then restore the task's state and generator (the result is unchanged)."""
-        task = self.task
-        if not task.compiled:
+        """With ``compile=True``: trigger the compilation of the env's step and reset sampling on a
+        hover command, then restore the episodes and the generator (the result is unchanged)."""
+        batch = self.batch
+        if not batch.compiled:
             return
-        state, gen = task.state, task.generator.get_state()
+        state, gen = batch.state, batch.generator.get_state()
         with torch.no_grad():
-            task.sample_initial()
-            task.step(task.u_hover.expand(task.num_envs, 4).clone(), auto_reset=False)
-        task.state = state
-        task.generator.set_state(gen)
+            batch.sample_initial()
+            batch.step(self.task.u_hover.expand(self.task.num_envs, 4).clone(), auto_reset=False)
+        batch.state = state
+        batch.generator.set_state(gen)
 
     # ------------------------------------------------------------------ training
     def _collect(self) -> TensorDictBase:
@@ -320,10 +322,10 @@ class PPO:
         # the running episode reward), so that a resumed run continues them exactly
         state = {"actor": self.gaussian.state_dict(), "critic": self.critic.state_dict(),
                  "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                 "task_rng": self.task.generator.get_state()}
+                 "task_rng": self.batch.generator.get_state()}
         carrier = self._carrier()
         if carrier is not None:
-            state.update(task_state=self.task.state_snapshot(), carrier=carrier.clone())
+            state.update(task_state=self.batch.state_snapshot(), carrier=carrier.clone())
         return state
 
     def _carrier(self) -> TensorDictBase | None:
@@ -340,10 +342,10 @@ class PPO:
         self.critic.load_state_dict(state["critic"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
-        self.task.generator.set_state(state["task_rng"])
+        self.batch.generator.set_state(state["task_rng"])
         carrier = self._carrier()
         if "carrier" in state and carrier is not None:
-            self.task.restore_state(state["task_state"])
+            self.batch.restore_state(state["task_state"])
             carrier.update(state["carrier"].to(carrier.device))
         else:                                   # a checkpoint of an earlier quadtorch: new episodes
             self.collector.reset()

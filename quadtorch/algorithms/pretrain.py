@@ -21,6 +21,7 @@ from quadtorch.algorithms.supervised import fit_epochs
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask
+from quadtorch.tasks.runner import Stepper, episode_generator
 
 
 @dataclass
@@ -34,24 +35,29 @@ class PretrainResult:
 
 
 @torch.no_grad()
-def collect_dataset(task: HoverTask, policy: nn.Module, steps: int, init: str = "throw") -> tuple[Tensor, Tensor]:
+def collect_dataset(task: HoverTask, policy: nn.Module, steps: int, init: str, episodes: torch.Generator,
+                    compile: bool = False) -> tuple[Tensor, Tensor]:
     """``(observations [envs * steps, obs_dim], targets [envs * steps, 15])`` from the given policy,
-    on the task's pure interface from its own generator (episodes from the ``init`` distribution)."""
-    rng = task.generator
-    state = task.initial_state(rng, init=init)
+    on the task's pure interface (episodes from the ``init`` distribution, drawn from ``episodes``;
+    the step through ``torch.compile`` when ``compile``)."""
+    rng = episodes
+    step = Stepper(task, compile=compile)
+    state = step.reset(rng, init=init)
     obs = task.observe(state)
     xs, ys = [], []
     for _ in range(steps):
         xs.append(obs)
         ys.append(task.state_targets(state))
-        state, out = task.transition(state, policy(obs), rng, auto_reset=True, init=init)
+        state, out = step.step(state, policy(obs), rng, auto_reset=True, init=init)
         obs = out.obs
     return torch.cat(xs), torch.cat(ys)
 
 
 def pretrain_policy(policy: MLPPolicy, task: HoverTask, cfg: DictConfig, generator: torch.Generator | None = None,
+                    episodes: torch.Generator | None = None, compile: bool = False,
                     log: Callable[[str, float, int], None] | None = None, progress: bool = False) -> PretrainResult:
-    """Pretrain ``policy``'s hidden layers in place; ``task`` must have ``cfg.envs`` environments."""
+    """Pretrain ``policy``'s hidden layers in place; ``task`` must have ``cfg.envs`` environments.
+    ``generator``: the fit's random numbers; ``episodes``: the data episodes' (default: seed 0)."""
     for key in ("steps", "init", "epochs", "batch_size", "lr"):
         if key not in cfg:
             raise ConfigError(f"pretrain.{key}", "missing")
@@ -60,7 +66,8 @@ def pretrain_policy(policy: MLPPolicy, task: HoverTask, cfg: DictConfig, generat
         raise ConfigError("pretrain", "steps, epochs and batch_size must be positive")
     res = PretrainResult()
     t0 = time.perf_counter()
-    X, Y = collect_dataset(task, policy, int(cfg.steps), cfg.init)
+    episodes = episode_generator(task, 0) if episodes is None else episodes
+    X, Y = collect_dataset(task, policy, int(cfg.steps), cfg.init, episodes, compile)
     res.collect_time_s = time.perf_counter() - t0
     res.dataset_size = X.shape[0]
 

@@ -42,7 +42,6 @@ def gradient_cosine(overrides: list[str], policy_state: dict | None, seed: int, 
         policy = algo.policy
         if policy_state is not None:
             policy.load_state_dict(policy_state)
-        algo.task.seed(seed)
         ret = algo.rollout()
         policy.zero_grad(set_to_none=True)
         (-ret.mean()).backward()

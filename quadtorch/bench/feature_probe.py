@@ -27,6 +27,7 @@ def run(cfg: DictConfig) -> dict:
     from quadtorch.algorithms.distill import dagger, load_teacher
     from quadtorch.config import load_config, make_task
     from quadtorch.evaluation import Evaluator
+    from quadtorch.tasks.runner import episode_generator
     from quadtorch.training import build_policy
 
     out = Path(cfg.out)
@@ -39,16 +40,17 @@ def run(cfg: DictConfig) -> dict:
     teacher_fn = load_teacher(path, task, key="teacher")
 
     # the teacher on the shared evaluation (it flies on the state; the evaluator hands it the scaled one)
-    s_eval = Evaluator(scfg.eval, partial(make_task, scfg))
+    s_eval = Evaluator(scfg.eval, partial(make_task, scfg), compile=bool(scfg.compile))
     s_task = s_eval.task(float(scfg.eval.seconds))
     teacher_metrics = s_eval.run(lambda obs: teacher_fn(s_task.encoder.to_raw(obs))).metrics()
 
-    f_eval = Evaluator(fcfg.eval, partial(make_task, fcfg))
+    f_eval = Evaluator(fcfg.eval, partial(make_task, fcfg), compile=bool(fcfg.compile))
     student = build_policy(fcfg, task)
     writer = SummaryWriter(str(out / "tb"))
     g = torch.Generator(device=task.device).manual_seed(int(cfg.seed) + 3)
     history = dagger(task, student, teacher_fn, int(cfg.rounds), int(cfg.epochs), int(cfg.batch_size), float(cfg.lr),
-                     generator=g, evaluate=lambda pol: f_eval.run(pol).metrics(),
+                     generator=g, episodes=episode_generator(task, int(fcfg.seed)), compile=bool(fcfg.compile),
+                     evaluate=lambda pol: f_eval.run(pol).metrics(),
                      log=lambda k, v, i: writer.add_scalar(k, v, i))
     rows = [{"round": h.round, "dataset": h.dataset_size, "fit_loss": h.fit_loss, "seconds": h.seconds, **h.metrics}
             for h in history]

@@ -38,9 +38,9 @@ import time
 import torch
 
 from quadtorch.config import compose_task, resolve_device
+from quadtorch.tasks.runner import TaskEnv
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.policies import MLPPolicy
-from quadtorch.tasks import HoverTask
 
 POLICY_MODES = ("policy", "policy_grad")
 MODES = ("sim", "rollout", *DIFFERENTIABLE_MODES, *POLICY_MODES)
@@ -110,12 +110,13 @@ class PeakMemory:
 
 
 def make_task(envs: int, mode: str, device: torch.device, dtype: torch.dtype, compile: bool, seed: int = 0,
-              dynamic: bool = False) -> HoverTask:
-    return compose_task("hover", "state", num_envs=envs, grad=GRAD[mode], device=device, dtype=dtype, seed=seed,
-                        compile=compile, dynamic=dynamic)
+              dynamic: bool = False) -> TaskEnv:
+    """The hover task as a stateful batch, its step compiled here (the benchmark runs the loop)."""
+    task = compose_task("hover", "state", num_envs=envs, grad=GRAD[mode], device=device, dtype=dtype)
+    return TaskEnv(task, seed=seed, compile=compile, dynamic=dynamic)
 
 
-def make_rollout(task: HoverTask, policy: MLPPolicy | None, mode: str, steps: int):
+def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int):
     hover = task.u_hover.expand(task.num_envs, 4).contiguous()
     params = list(policy.parameters()) if policy is not None else []
 

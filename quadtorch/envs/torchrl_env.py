@@ -12,6 +12,7 @@ from torchrl.envs import EnvBase
 from quadtorch.config import compose_task, load_config, make_task, resolve_device, resolve_dtype
 from quadtorch.errors import ConfigError
 from quadtorch.tasks import HoverTask, TaskState
+from quadtorch.tasks.runner import TaskEnv
 
 
 class QuadrotorHoverEnv(EnvBase):
@@ -28,6 +29,9 @@ class QuadrotorHoverEnv(EnvBase):
     can be written against this env. ``env.reset(td)`` with ``"p"``/``"R"`` (and optionally
     ``"v"``/``"omega"``) starts the environments from those states; a ``"_reset"`` mask resets only
     part of the batch.
+
+    The env owns the episodes in flight, their generator (``seed``) and the compilation of the
+    step (``compile``): a :class:`~quadtorch.tasks.runner.TaskEnv` (:attr:`batch`) over the pure task.
     """
 
     batch_locked = True
@@ -42,9 +46,10 @@ class QuadrotorHoverEnv(EnvBase):
             if obs not in ("state", "features"):
                 raise ConfigError("obs", f"must be 'state' or 'features', got {obs!r}")
             task = compose_task(name, obs, quadrotor, camera, num_envs=num_envs, task_overrides=task_overrides,
-                                grad=grad, device=resolve_device(device), dtype=resolve_dtype(dtype), seed=seed,
-                                randomize=randomize, compile=compile)
+                                grad=grad, device=resolve_device(device), dtype=resolve_dtype(dtype),
+                                randomize=randomize)
         self.task = task
+        self.batch = TaskEnv(task, seed=seed, compile=compile)
         super().__init__(device=task.device, batch_size=torch.Size([task.num_envs]))
         self._make_specs()
 
@@ -54,7 +59,8 @@ class QuadrotorHoverEnv(EnvBase):
         """Build from a composed Hydra config (``conf/config.yaml``) or from overrides of it."""
         if cfg is None:
             cfg = load_config(overrides or [])
-        return cls(task=make_task(cfg, num_envs=num_envs, grad=grad, **kwargs))
+        return cls(task=make_task(cfg, num_envs=num_envs, grad=grad, **kwargs), seed=int(cfg.seed),
+                   compile=bool(cfg.compile))
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
@@ -101,22 +107,21 @@ class QuadrotorHoverEnv(EnvBase):
                     raise ValueError("reset: a given state needs both 'p' and 'R'")
                 given = t.state_from(tensordict.get("p"), tensordict.get("R"),
                                      tensordict.get("v", None), tensordict.get("omega", None))
-        state = t.reset(mask=mask, state=given)
+        state = self.batch.reset(mask=mask, state=given)
         zeros = torch.zeros(t.num_envs, 1, dtype=torch.bool, device=t.device)
         out = self._observation_td(t.observe(state), state)
         out.update(done=zeros, terminated=zeros.clone(), truncated=zeros.clone())
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        t = self.task
-        out = t.step(tensordict.get("action"), auto_reset=False)
+        out = self.batch.step(tensordict.get("action"), auto_reset=False)
         terminated = out.terminated.unsqueeze(-1)
         truncated = out.truncated.unsqueeze(-1)
-        td = self._observation_td(out.obs, t.state)
+        td = self._observation_td(out.obs, self.batch.state)
         td.update(reward=out.reward.unsqueeze(-1), terminated=terminated, truncated=truncated,
                   done=terminated | truncated)
         return TensorDict(td, batch_size=self.batch_size, device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
-            self.task.seed(seed)
+            self.batch.seed(seed)

@@ -63,13 +63,15 @@ def policy_input_size(policy) -> int:
 
 
 @torch.no_grad()
-def fly_exported(policy, task: HoverTask, kind: str, initial, steps: int) -> dict[str, Tensor]:
+def fly_exported(policy, task: HoverTask, kind: str, initial, steps: int,
+                 generator: torch.Generator | None = None) -> dict[str, Tensor]:
     """Fly ``policy`` (an exported module: raw observation in, action out) on the plant ``task`` from
     the states ``initial`` for ``steps`` policy steps; returns per-episode ``return``, ``crashed``,
-    final ``position_error`` and ``speed`` and the observations the policy saw (``observations``)."""
+    final ``position_error`` and ``speed`` and the observations the policy saw (``observations``).
+    ``generator``: the draws of the task's gusts, if any (the contract's observation is noise-free)."""
     task.episode_steps = steps              # the crash cost counts the time left of this episode
-    task.reset(state=initial)
-    q = task.state.quad
+    state = initial
+    q = state.quad
     obs_builder = ContractObserver.for_task(task, kind)
     obs_builder.start(q.p, q.R)
     n = q.p.shape[0]
@@ -80,7 +82,7 @@ def fly_exported(policy, task: HoverTask, kind: str, initial, steps: int) -> dic
         raw = obs_builder.observe(q.p, q.R, q.v)
         seen.append(raw)
         u = policy(raw.to(torch.float32)).to(task.dtype)
-        out = task.step(u, auto_reset=False)
+        state, out = task.step(state, u, generator, auto_reset=False)
         ret = ret + torch.where(alive, out.reward, torch.zeros_like(out.reward))
         alive = alive & ~out.terminated
         q = out.next_quad

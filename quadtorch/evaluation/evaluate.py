@@ -11,6 +11,7 @@ from torch import Tensor
 
 from quadtorch.errors import ConfigError
 from quadtorch.tasks import HoverTask
+from quadtorch.tasks.runner import Stepper
 
 Policy = Callable[[Tensor], Tensor]
 
@@ -87,9 +88,12 @@ class Evaluator:
     the task's target (:meth:`~quadtorch.tasks.HoverTask.target_errors`: the goal when hovering, the
     reference when tracking); a task with a moving target also gets the tracking RMSE and the share
     of the steps within ``eval.tracking_tol`` of it (a crashed episode is outside from its crash on).
+
+    The evaluator runs its own loop on the task's pure interface: it owns the generators and the
+    compiled step (``eval.compile``; ``null`` follows ``compile``, the run's setting).
     """
 
-    def __init__(self, eval_cfg: Mapping[str, Any], make_task: Callable[..., HoverTask]):
+    def __init__(self, eval_cfg: Mapping[str, Any], make_task: Callable[..., HoverTask], compile: bool = False):
         self.cfg = eval_cfg
         for key in ("num_envs", "seed", "init", "seconds", "long_seconds", "success"):
             if key not in eval_cfg:
@@ -98,7 +102,9 @@ class Evaluator:
         if n < 1:
             raise ConfigError("eval.num_envs", f"must be positive, got {n}")
         self._make_task = make_task
+        self._compile = bool(compile if eval_cfg.get("compile") is None else eval_cfg["compile"])
         self._task: HoverTask | None = None
+        self._stepper: Stepper | None = None
         self._initial = None
         self.num_envs = n
         s = eval_cfg["success"]
@@ -111,8 +117,8 @@ class Evaluator:
     def task(self, seconds: float) -> HoverTask:
         """The evaluation task (one for every episode length: its length is a tensor, no recompile)."""
         if self._task is None:
-            opts = {} if self.cfg.get("compile") is None else {"compile": bool(self.cfg["compile"])}
-            self._task = self._make_task(num_envs=self.num_envs, grad="none", seed=int(self.cfg["seed"]), **opts)
+            self._task = self._make_task(num_envs=self.num_envs, grad="none")
+            self._stepper = Stepper(self._task, compile=self._compile)
             self._initial = {}
         steps = int(round(seconds / self._task.dt))
         if steps < 1:
@@ -129,9 +135,9 @@ class Evaluator:
             raise ConfigError("eval.init", f"must be one of {DISTRIBUTIONS}, got {init!r}")
         if init not in self._initial:
             task = self._task
-            task.seed(int(self.cfg["seed"]) + DISTRIBUTIONS.index(init))
-            task._draw_noise(task.num_envs, "default")   # the draw of the task's first reset, as ever since
-            self._initial[init] = task.sample_initial(init=init)
+            g = torch.Generator(device=task.device).manual_seed(int(self.cfg["seed"]) + DISTRIBUTIONS.index(init))
+            task.draw_noise(task.num_envs, "default", g)   # skipped, as the first draw has been since quadtorch began
+            self._initial[init] = self._stepper.reset(g, init=init)
         return self._initial[init]
 
     @torch.no_grad()
@@ -141,31 +147,32 @@ class Evaluator:
         start = time.perf_counter()
         seconds = float(self.cfg["seconds"] if seconds is None else seconds)
         task = self.task(seconds)
-        task.reset(state=self.initial_states(str(self.cfg["init"] if init is None else init)))
-        task.seed(int(self.cfg["seed"]) + _NOISE_SEED)    # observation noise (if any): the same draw every run
+        state = self.initial_states(str(self.cfg["init"] if init is None else init))
+        # observation noise and gusts (if any): the same draw every run
+        g = torch.Generator(device=task.device).manual_seed(int(self.cfg["seed"]) + _NOISE_SEED)
         n, T = task.num_envs, task.episode_steps
-        obs = task.observe(task.state)
+        obs = task.observe(state)
         alive = torch.ones(n, dtype=torch.bool, device=task.device)
         ret = torch.zeros(n, dtype=task.dtype, device=task.device)
         k = min(self.plot_envs, n)
-        positions = [task.state.quad.p[:k].clone()]
-        targets = [task.target_positions(task.state)[:k].clone()]
-        attitudes = [task.state.quad.R[:k].clone()]
-        e, sp = task.target_errors(task.state)
+        positions = [state.quad.p[:k].clone()]
+        targets = [task.target_positions(state)[:k].clone()]
+        attitudes = [state.quad.R[:k].clone()]
+        e, sp = task.target_errors(state)
         err, speed, inside = [e], [sp], [e < self.tracking_tol]
         for _ in range(T):
-            out = task.step(policy(obs), auto_reset=False)     # no reset: task.state is the state reached
+            state, out = self._stepper.step(state, policy(obs), g, auto_reset=False)   # ended episodes stay ended
             ret = ret + torch.where(alive, out.reward, torch.zeros_like(out.reward))
             alive = alive & ~out.terminated
             obs = out.obs
-            e, sp = task.target_errors(task.state)
+            e, sp = task.target_errors(state)
             positions.append(torch.where(alive[:k, None], out.next_quad.p[:k], positions[-1]))
-            targets.append(task.target_positions(task.state)[:k])
+            targets.append(task.target_positions(state)[:k])
             attitudes.append(torch.where(alive[:k, None, None], out.next_quad.R[:k], attitudes[-1]))
             err.append(torch.where(alive, e, err[-1]))
             speed.append(torch.where(alive, sp, speed[-1]))
             inside.append(alive & (e < self.tracking_tol))
-        q = task.state.quad
+        q = state.quad
         success = alive & (err[-1] < self.position_tol) & (speed[-1] < self.velocity_tol) & \
             (q.R[:, 2, 2] > self.cos_tilt_tol)
         err_t = torch.stack(err)

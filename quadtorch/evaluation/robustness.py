@@ -114,7 +114,7 @@ def robustness_sweep(cfg: DictConfig, policy: Callable, progress: Callable[[str]
             OmegaConf.set_struct(c, False)
             for key, value in perturbation_overrides(cfg, kind, level).items():
                 OmegaConf.update(c, key, value, merge=False)
-            ev = Evaluator(c.eval, partial(make_task, c))
+            ev = Evaluator(c.eval, partial(make_task, c), compile=bool(c.compile))
             short = ev.run(policy)
             long = ev.run(policy, seconds=seconds)
             row = {"perturbation": kind, "level": float(level), "return": short.mean_return,

@@ -1,10 +1,11 @@
 """Hover / recovery task: reset distributions, observations, reward, termination.
 
-:class:`HoverTask` is the batched simulator the trainers and the torchrl adapter build on. It
-holds the state of ``num_envs`` vehicles as tensors and advances all of them with one call to
-:meth:`HoverTask.step`. The step itself is a pure function of tensors (:meth:`HoverTask.step_core`),
-so it can be wrapped by ``torch.compile`` (``compile=True``); random numbers for resets are drawn
-outside it from the task's seeded ``torch.Generator``.
+:class:`HoverTask` is a definition of the task for a batch of ``num_envs`` vehicles, pure over
+tensors: ``state = task.reset(generator, n)`` draws initial states and
+``state, out = task.step(state, action, generator)`` advances them by one policy step (auto-reset
+from ``generator``). The task holds no episode state, generator or compiled code; whoever runs the
+loop owns those (:mod:`quadtorch.tasks.runner`: a :class:`~quadtorch.tasks.runner.Stepper` compiles
+the step's tensor core, a :class:`~quadtorch.tasks.runner.TaskEnv` is a stateful batch).
 """
 from __future__ import annotations
 
@@ -20,12 +21,13 @@ from quadtorch.dynamics.model import check_grad_mode, split_commands
 from quadtorch.dynamics.params import rate_loop_spectral_radius
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.sensors import DoubleSphereCamera
+from quadtorch.tasks.episode import EpisodeLength
 from quadtorch.tasks.noise import FeatureGate, ObservationNoise
 from quadtorch.tasks.observation import ObservationEncoder
 from quadtorch.tasks.registry import register_task
 from quadtorch.tasks.reward import HoverReward
-from quadtorch.tasks.settings import read_floats, read_range
-from quadtorch.tasks.vehicle import VehicleRandomization
+from quadtorch.tasks.settings import read_floats
+from quadtorch.tasks.vehicle import ThrustDragRandomization, VehicleRandomization
 from quadtorch.tasks.wind import Wind
 from quadtorch.utils.rotations import euler_zyx_to_matrix
 
@@ -168,17 +170,15 @@ class HoverTask:
             through the 1 kHz model) or ``"none"``.
         delay: command delay in seconds; ``None`` takes ``task_cfg.delay``.
         randomize: per-episode domain randomisation; ``None`` takes ``task_cfg.randomize``.
-        compile: wrap the step in ``torch.compile``.
-        dynamic: ``torch.compile``'s ``dynamic``: ``False`` specialises on ``num_envs`` (fastest),
-            ``True`` compiles one kernel for every batch size (benchmarks over many sizes).
+
+    ``num_envs`` is the default batch of :meth:`reset`; :meth:`step` takes any batch.
     """
 
     moving_target = False        # the target is the fixed goal (evaluation: no tracking metrics)
 
     def __init__(self, task_cfg: Mapping[str, Any], quad_cfg: Mapping[str, Any], camera_cfg: Mapping[str, Any] | None,
                  num_envs: int, obs: str = "state", grad: str = "simple", device: str | torch.device = "cpu",
-                 dtype: torch.dtype = torch.float32, seed: int = 0, delay: float | None = None,
-                 randomize: bool | None = None, compile: bool = False, dynamic: bool | None = False):
+                 dtype: torch.dtype = torch.float32, delay: float | None = None, randomize: bool | None = None):
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ConfigError("num_envs", f"must be a positive integer, got {num_envs!r}")
         if obs not in OBS_MODES:
@@ -210,13 +210,11 @@ class HoverTask:
                                                       f"{rho:.3f} >= 1); lower the gains or the integration step")
         self.schedule = delay_schedule(self.delay, self.dt, self.sim_dt)
         self.dynamics = QuadrotorDynamics(self.params, self.schedule, grad)
-        # a tensor, so that changing the episode length does not recompile the step
-        self._episode_len = torch.zeros((), dtype=torch.long, device=self.device)
-        self.episode_steps = int(task_cfg["episode_steps"])
+        self.episode = EpisodeLength(int(task_cfg["episode_steps"]), self.device)
         self.randomize = bool(task_cfg["randomize"] if randomize is None else randomize)
         rnd = task_cfg["randomization"]
-        self.thrust_range = read_range(rnd, "thrust_scale", "task.randomization")
-        self.drag_range = read_range(rnd, "drag_scale", "task.randomization")
+        self.scales = ThrustDragRandomization.from_config(rnd, self.randomize)
+        self.thrust_range, self.drag_range = self.scales.thrust_scale, self.scales.drag_scale
         vehicle = VehicleRandomization.from_config(rnd, self.sim_dt)
         self.vehicle_rand = vehicle if self.randomize else VehicleRandomization()
         heaviest = self.params.mass * self.params.gravity * self.vehicle_rand.mass_scale[1]
@@ -306,14 +304,6 @@ class HoverTask:
             raise ConfigError("task.feature_gate.hold", "holds a reading from the previous frame: needs task.feature_frames >= 2")
         self._obs_noise_dim = self.noise.state_dim(obs)
         self.encoder = ObservationEncoder(*self.observation_affine(), self.observation_mix())
-        self.generator = torch.Generator(device=self.device)
-        self.seed(seed)
-        self.compiled = bool(compile)
-        if compile:
-            _raise_recompile_limit()
-        self._step_fn = torch.compile(self.step_core, dynamic=dynamic) if compile else self.step_core
-        self._sample_fn = torch.compile(self._reset_from_noise, dynamic=dynamic) if compile else self._reset_from_noise
-        self.state: TaskState = self.reset()
 
     # ------------------------------------------------------------------ set-up helpers
     @property
@@ -324,40 +314,34 @@ class HoverTask:
     def grad(self, mode: str) -> None:
         self.dynamics.grad = check_grad_mode(mode)
 
-    def seed(self, seed: int) -> None:
-        self.generator.manual_seed(int(seed))
-
     @property
     def episode_steps(self) -> int:
-        return int(self._episode_len)
+        return self.episode.steps
 
     @episode_steps.setter
     def episode_steps(self, steps: int) -> None:
-        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
-            raise ConfigError("task.episode_steps", f"must be a positive integer, got {steps!r}")
-        self._episode_len.fill_(steps)
+        self.episode.steps = steps
 
     @property
     def hover_motor_speed(self) -> float:
         return self.params.hover_motor_speed
 
     # ------------------------------------------------------------------ reset
-    def _draw_noise(self, n: int, init: str, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    def draw_noise(self, n: int, init: str, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """The ``(uniform, normal)`` numbers of ``n`` resets (:meth:`reset_from_noise` maps them)."""
         # the pure distributions keep their random stream; a task's reference draws the last columns
-        g_ = self.generator if generator is None else generator
         width = _N_UNIFORM + (1 if init == "mix" else 0) + self.reference_noise_dim
-        u = torch.rand(n, width, generator=g_, device=self.device, dtype=self.dtype)
-        g = torch.randn(n, _N_NORMAL, generator=g_, device=self.device, dtype=self.dtype)
+        kw = dict(generator=generator, device=self.device, dtype=self.dtype)
+        u = torch.rand(n, width, **kw)
+        g = torch.randn(n, _N_NORMAL, **kw)
         if self.wind.active:                  # drawn after the rest: the initial states stay those without wind
-            g = torch.cat((g, torch.randn(n, self.wind.dim, generator=g_, device=self.device, dtype=self.dtype)), -1)
+            g = torch.cat((g, torch.randn(n, self.wind.dim, **kw)), -1)
         if self.vehicle_rand.active:          # uniform numbers, carried behind the normal ones
-            g = torch.cat((g, torch.rand(n, self.vehicle_rand.dim, generator=g_, device=self.device, dtype=self.dtype)), -1)
+            g = torch.cat((g, torch.rand(n, self.vehicle_rand.dim, **kw)), -1)
         return u, g
 
-    def _reset_from_noise(self, uniform: Tensor, normal: Tensor, dist: "InitDistribution | InitMixture") -> TaskState:
+    def reset_from_noise(self, uniform: Tensor, normal: Tensor, dist: "InitDistribution | InitMixture") -> TaskState:
         """Initial states from uniform ``[N, 10]`` (``[N, 11]`` for a mixture) and normal ``[N, 6]`` noise."""
-        n = uniform.shape[0]
-        t = dict(device=self.device, dtype=self.dtype)
         margin, tilt, vel_std, omega_std = dist.parameters(uniform)
         lo = self.box_low + margin
         hi = self.box_high - margin
@@ -369,14 +353,7 @@ class HoverTask:
         R = euler_zyx_to_matrix(yaw, pitch, roll)
         v = self.start_velocity(vel_std * normal[:, 0:3], ref)
         omega = omega_std * normal[:, 3:6]
-        if self.randomize:
-            tlo, thi = self.thrust_range
-            dlo, dhi = self.drag_range
-            thrust_scale = tlo + (thi - tlo) * uniform[:, 6:7]
-            drag_scale = dlo + (dhi - dlo) * uniform[:, 7:10]
-        else:
-            thrust_scale = torch.ones(n, 1, **t)
-            drag_scale = torch.ones(n, 3, **t)
+        thrust_scale, drag_scale = self.scales.draw(uniform[:, 6:10])
         w = _N_NORMAL + self.wind.dim
         vehicle = self.vehicle_rand.initial(normal[:, w:], self._delay_steps, self.sim_dt) if self.vehicle_rand.active \
             else None
@@ -445,18 +422,17 @@ class HoverTask:
                                   f"motor time constant scale {tau:g}) makes the body-rate loop unstable at "
                                   f"task.sim_dt = {self.sim_dt:g} s (spectral radius {rho:.3f} >= 1)")
 
-    def initial_state(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
+    def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None,
+              sample=None) -> TaskState:
         """Pure reset: ``n`` (default ``num_envs``) initial states of the ``init`` distribution
-        (default: the task's) drawn from ``generator``; the task's own :attr:`state` is untouched."""
+        (default: the task's) drawn from ``generator``. ``sample``: the function that maps the draw
+        to states (default :meth:`reset_from_noise`; a :class:`~quadtorch.tasks.runner.Stepper`
+        passes its compiled copy)."""
         init = self.init if init is None else init
         if init not in INIT_MODES:
             raise ConfigError("init", f"must be one of {INIT_MODES}, got {init!r}")
-        uniform, normal = self._draw_noise(self.num_envs if n is None else n, init, generator)
-        return self._sample_fn(uniform, normal, self.init_distributions[init])
-
-    def sample_initial(self, n: int | None = None, init: str | None = None) -> TaskState:
-        """Draw ``n`` initial states from the ``init`` distribution with the task's own generator."""
-        return self.initial_state(self.generator, n, init)
+        uniform, normal = self.draw_noise(self.num_envs if n is None else n, init, generator)
+        return (self.reset_from_noise if sample is None else sample)(uniform, normal, self.init_distributions[init])
 
     def state_from(self, p: Tensor, R: Tensor, v: Tensor | None = None, omega: Tensor | None = None) -> TaskState:
         """A task state from given poses (and velocities), without randomisation (nominal vehicle)."""
@@ -477,20 +453,6 @@ class HoverTask:
         if not bool((torch.linalg.det(R) > 0).all()):
             raise ValueError("R: reset attitudes must be rotations (det R = +1), not reflections")
         return self._initial_state(p, R, v, omega, torch.ones(n, 1, **t), torch.ones(n, 3, **t))
-
-    def reset(self, mask: Tensor | None = None, state: TaskState | None = None, init: str | None = None) -> TaskState:
-        """Reset the environments where ``mask`` is true (all when ``None``).
-
-        ``state`` gives the states to start from (``[N, ...]``, only the masked rows are used);
-        otherwise they are drawn from the ``init`` distribution. Rows outside the mask keep their
-        values and their autograd history.
-        """
-        fresh = self.sample_initial(init=init) if state is None else state
-        if mask is None:
-            self.state = fresh
-        else:
-            self.state = merge_states(mask, fresh, self.state)
-        return self.state
 
     # ------------------------------------------------------------------ observation
     @staticmethod
@@ -591,9 +553,9 @@ class HoverTask:
         the task's :attr:`encoder` (:meth:`observation_affine`, then :meth:`observation_mix`)."""
         return self.encoder(self.raw_observation(state))
 
-    def state_targets(self, state: TaskState | None = None) -> Tensor:
+    def state_targets(self, state: TaskState) -> Tensor:
         """The 15-value regression target of pretraining: ``[p scaled to the box, vec(R), v / v_bound]``."""
-        q = (self.state if state is None else state).quad
+        q = state.quad
         n = q.p.shape[0]
         return torch.cat((self.scale_position(q.p), q.R.reshape(n, 9), q.v / self.v_bound), dim=-1)
 
@@ -627,7 +589,7 @@ class HoverTask:
                   ) -> tuple[TaskState, Tensor, Tensor, Tensor, Tensor, QuadState]:
         """Pure step: ``(state, action, reset noise or None) -> (state', obs', reward, terminated, truncated, quad')``.
 
-        ``noise`` is the ``(uniform, normal)`` draw of :meth:`_draw_noise`: the environments that end
+        ``noise`` is the ``(uniform, normal)`` draw of :meth:`draw_noise`: the environments that end
         restart from the initial states it maps to (in the same compiled graph as the step).
         ``grad``: the gradient mode of this step (``None``: the task's). ``obs_rand``: the
         observation noise's draw (:meth:`ObservationNoise.draw`), ``None`` when it is off;
@@ -652,7 +614,7 @@ class HoverTask:
         inside = ((quad.p >= self.box_low) & (quad.p <= self.box_high)).all(-1)
         terminated = ~(inside & finite)
         t_next = state.t + 1
-        truncated = (t_next >= self._episode_len) & ~terminated
+        truncated = self.episode.truncated(t_next, terminated)
 
         p_target, v_target = self.target(t_next, state.ref)
         v_err = quad.v if v_target is None else quad.v - v_target
@@ -660,7 +622,7 @@ class HoverTask:
         rate = torch.where(finite, rate, torch.zeros_like(rate))
         reward = self.dt * rate
         if self.reward_fn.crash_penalty:
-            time_left = (self._episode_len - t_next).clamp(min=0).to(self.dtype) * self.dt
+            time_left = self.episode.steps_left(t_next).to(self.dtype) * self.dt
             reward = reward + torch.where(terminated, rate.detach() * time_left, torch.zeros_like(rate))
 
         if self.n_frames:
@@ -671,7 +633,8 @@ class HoverTask:
         nxt = TaskState(quad, hist, features, t_next, state.thrust_scale, state.drag_scale, state.ref,
                         state.obs_noise, self.wind.advance(state.wind, wind_rand, self.dt), state.vehicle)
         if noise is not None:
-            fresh = self._reset_from_noise(noise[0], noise[1], self.init_distributions[self.init if init is None else init])
+            dist = self.init_distributions[self.init if init is None else init]
+            fresh = self.reset_from_noise(noise[0], noise[1], dist)
             done = terminated | truncated
             nxt = merge_states(done, fresh, nxt)
         if obs_rand is not None:              # measured, not true: the newest frame, or this step's state noise
@@ -685,29 +648,18 @@ class HoverTask:
                 nxt = nxt._replace(features=torch.cat((frame.unsqueeze(1), nxt.features[:, 1:]), dim=1))
         return nxt, self.observe(nxt), reward, terminated, truncated, quad
 
-    def step(self, action: Tensor, auto_reset: bool = True, grad: str | None = None) -> StepOutput:
-        """Advance every environment by one policy step under ``action`` ``[N, 4]`` (physical units).
-
-        With ``auto_reset`` the environments that crashed or reached the episode length start a new
-        episode (fresh draws from the task's initial distribution) while the others keep their
-        autograd history; the returned observation is then that of the new episode. ``grad`` is
-        the gradient mode of this step (``simple``, ``lagged``, ``full``, ``none``; ``None``: the
-        task's own, :attr:`grad`): a trainer passes its mode per call instead of changing the task.
-        """
-        self.state, out = self.transition(self.state, action, self.generator, grad, auto_reset=auto_reset)
-        return out
-
-    def transition(self, state: TaskState, action: Tensor, generator: torch.Generator | None = None,
-                   grad: str | None = None, auto_reset: bool | None = None, init: str | None = None
-                   ) -> tuple[TaskState, StepOutput]:
-        """Pure step: ``(state, action) -> (next state, output)``; the task's own :attr:`state` is
-        untouched.
+    def step(self, state: TaskState, action: Tensor, generator: torch.Generator | None = None,
+             grad: str | None = None, auto_reset: bool | None = None, init: str | None = None, core=None
+             ) -> tuple[TaskState, StepOutput]:
+        """Pure step: ``(state, action) -> (next state, output)``.
 
         With ``auto_reset`` (default: when a ``generator`` is given) the episodes that end restart
         from initial states drawn from ``generator``; otherwise they are left where they ended (the
         caller decides), from the ``init`` distribution (``None``: the task's). Observation noise, when
         configured, is drawn from ``generator`` too. ``grad`` is the gradient mode of this step
-        (``None``: the task's own)."""
+        (``None``: the task's own). ``core``: the function that computes the step from its inputs and
+        draws (default :meth:`step_core`; a :class:`~quadtorch.tasks.runner.Stepper` passes its
+        compiled copy)."""
         n = state.t.shape[0]
         auto_reset = generator is not None if auto_reset is None else bool(auto_reset)
         if generator is None and (auto_reset or self.noise.active(self.obs_mode) or self.wind.gusting):
@@ -726,26 +678,22 @@ class HoverTask:
         init = self.init if init is None else init
         if init not in INIT_MODES:
             raise ConfigError("init", f"must be one of {INIT_MODES}, got {init!r}")
-        noise = self._draw_noise(n, init, generator) if auto_reset else None
+        noise = self.draw_noise(n, init, generator) if auto_reset else None
         obs_rand = None if generator is None else self.noise.draw(
             self.obs_mode, n, self.feature_points.shape[0], generator, self.device, self.dtype)
         wind_rand = None if generator is None or not self.wind.gusting else torch.randn(
             n, 3, generator=generator, device=self.device, dtype=self.dtype)
-        nxt, obs, reward, terminated, truncated, quad = self._step_fn(
+        nxt, obs, reward, terminated, truncated, quad = (self.step_core if core is None else core)(
             state, action, noise, grad, obs_rand, wind_rand, None if init == self.init else init)
         return nxt, StepOutput(obs, reward, terminated, truncated, quad)
-
-    def state_snapshot(self) -> TaskState:
-        """A detached copy of the current state (what a checkpoint keeps of the episodes in flight)."""
-        return copy_state(self.state)
 
     def conform_state(self, state: TaskState) -> TaskState:
         """A stored state (a checkpoint's snapshot) on this task's device and dtype, with the
         fields of older snapshots filled in; pure."""
-        ref = self.state
-        if state.ref is None:                 # a snapshot of before the task's ``ref`` field (hover: empty)
-            state = state._replace(ref=ref.ref)
+        ref = self.reset(torch.Generator(device=self.device).manual_seed(0), n=1)   # the fields' widths
         n = state.t.shape[0]
+        if state.ref is None:                 # a snapshot of before the task's ``ref`` field (hover: empty)
+            state = state._replace(ref=ref.ref.expand(n, -1).clone())
         if state.obs_noise is None:           # ... or of before the observation noise, or the wind
             state = state._replace(obs_noise=torch.zeros_like(ref.obs_noise[:1]).expand(n, -1).clone())
         if state.wind is None:
@@ -753,14 +701,6 @@ class HoverTask:
         if state.vehicle is None:
             state = state._replace(vehicle=self._nominal_vehicle(n))
         return _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
-
-    def restore_state(self, state: TaskState) -> None:
-        """Continue from a :meth:`state_snapshot`."""
-        self.state = self.conform_state(state)
-
-    def detach_(self) -> None:
-        """Cut the autograd history of the current state (start of a new training window)."""
-        self.state = detach_state(self.state)
 
 
 def copy_state(state: TaskState) -> TaskState:
@@ -771,16 +711,3 @@ def copy_state(state: TaskState) -> TaskState:
 def detach_state(state: TaskState) -> TaskState:
     """``state`` without its autograd history (the start of a new training window)."""
     return _map_state(lambda x: x.detach(), state)
-
-
-def _raise_recompile_limit(limit: int = 256) -> None:
-    """Every task instance (and grad mode) compiles its own variant of the step; torch's default
-    limit of 8 variants per function would silently fall back to eager in benchmarks and trainers
-    that build several tasks."""
-    cfg = torch._dynamo.config
-    for name in ("recompile_limit", "cache_size_limit"):
-        if hasattr(cfg, name) and getattr(cfg, name) < limit:
-            setattr(cfg, name, limit)
-    if hasattr(cfg, "accumulated_recompile_limit") and cfg.accumulated_recompile_limit < 4 * limit:
-        cfg.accumulated_recompile_limit = 4 * limit
-

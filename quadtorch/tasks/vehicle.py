@@ -33,6 +33,27 @@ DIM = sum(_WIDTHS) + 1          # + the delay in integration steps
 
 
 @dataclass(frozen=True)
+class ThrustDragRandomization:
+    """The paper's per-episode randomisation (``task.randomize``): a rotor-thrust scale and a drag
+    scale per axis, uniform in ``task.randomization.thrust_scale`` / ``drag_scale``; off: ones."""
+    thrust_scale: tuple[float, float] = (1.0, 1.0)
+    drag_scale: tuple[float, float] = (1.0, 1.0)
+    active: bool = False
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any], active: bool) -> "ThrustDragRandomization":
+        return cls(read_range(cfg, "thrust_scale", "task.randomization"),
+                   read_range(cfg, "drag_scale", "task.randomization"), bool(active))
+
+    def draw(self, uniform: Tensor) -> tuple[Tensor, Tensor]:
+        """``(thrust scale [N, 1], drag scale [N, 3])`` from uniform numbers ``[N, 4]``."""
+        if not self.active:
+            return uniform.new_ones(uniform.shape[0], 1), uniform.new_ones(uniform.shape[0], 3)
+        (tlo, thi), (dlo, dhi) = self.thrust_scale, self.drag_scale
+        return tlo + (thi - tlo) * uniform[:, 0:1], dlo + (dhi - dlo) * uniform[:, 1:4]
+
+
+@dataclass(frozen=True)
 class VehicleRandomization:
     mass_scale: tuple[float, float] = (1.0, 1.0)
     inertia_scale: tuple[float, float] = (1.0, 1.0)              # per axis

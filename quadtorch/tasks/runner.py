@@ -1,0 +1,158 @@
+"""Running a task: the loop owner's compiled step, and a stateful batch over the pure task.
+
+A task (:class:`~quadtorch.tasks.HoverTask` and the tasks registered beside it) is a definition:
+``state = task.reset(generator, n)`` and ``state, out = task.step(state, action, generator)`` are
+pure functions of tensors and the task holds no episode state, generator or compiled code. What
+runs the loop decides the rest:
+
+* :class:`Stepper` -- the task's ``reset`` and ``step`` with their tensor cores wrapped by
+  ``torch.compile`` (or not): a trainer, the evaluator, the torchrl env or a benchmark builds one
+  and so owns the compilation and its recompile limit;
+* :class:`TaskEnv` -- the episodes in flight and their seeded generator around a :class:`Stepper`
+  (``env.reset()``, ``env.step(action)``), for code that wants a stateful batch: the torchrl
+  adapter, interactive use, tests.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, copy_state, detach_state, merge_states
+
+
+def raise_recompile_limit(limit: int = 256) -> None:
+    """Every task instance (and grad mode) compiles its own variant of the step; torch's default
+    limit of 8 variants per function would silently fall back to eager in benchmarks and trainers
+    that build several tasks."""
+    cfg = torch._dynamo.config
+    for name in ("recompile_limit", "cache_size_limit"):
+        if hasattr(cfg, name) and getattr(cfg, name) < limit:
+            setattr(cfg, name, limit)
+    if hasattr(cfg, "accumulated_recompile_limit") and cfg.accumulated_recompile_limit < 4 * limit:
+        cfg.accumulated_recompile_limit = 4 * limit
+
+
+def episode_generator(task: HoverTask, seed: int) -> torch.Generator:
+    """A loop's generator of episodes, seeded with ``seed``; its stream starts after one reset draw
+    of ``task.num_envs`` states, where a task's own generator stood once it had drawn its first
+    episodes (as :class:`TaskEnv` still does), so that a seed gives the runs it always gave."""
+    g = torch.Generator(device=task.device).manual_seed(int(seed))
+    task.draw_noise(task.num_envs, task.init, g)
+    return g
+
+
+class Stepper:
+    """``reset`` and ``step`` of ``task`` with the tensor work compiled when ``compile``.
+
+    The task's argument checks and random draws stay outside the compiled graph; its pure cores
+    (:meth:`~quadtorch.tasks.HoverTask.step_core`, :meth:`~quadtorch.tasks.HoverTask.reset_from_noise`)
+    are what ``torch.compile`` wraps. ``dynamic`` is ``torch.compile``'s: ``False`` specialises on the
+    batch size (fastest), ``True`` compiles one kernel for every batch size. Eager and compiled
+    steppers give the same states from the same generator.
+    """
+
+    def __init__(self, task: HoverTask, compile: bool = False, dynamic: bool | None = False):
+        if isinstance(task, TaskEnv):
+            raise TypeError("task: a Stepper runs the pure task (env.task), not a TaskEnv")
+        self.task = task
+        self.compiled = bool(compile)
+        if self.compiled:
+            raise_recompile_limit()
+            self._core = torch.compile(task.step_core, dynamic=dynamic)
+            self._sample = torch.compile(task.reset_from_noise, dynamic=dynamic)
+        else:
+            self._core, self._sample = task.step_core, task.reset_from_noise
+
+    def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
+        return self.task.reset(generator, n, init, sample=self._sample)
+
+    def step(self, state: TaskState, action: Tensor, generator: torch.Generator | None = None,
+             grad: str | None = None, auto_reset: bool | None = None, init: str | None = None
+             ) -> tuple[TaskState, StepOutput]:
+        return self.task.step(state, action, generator, grad, auto_reset, init, core=self._core)
+
+
+class TaskEnv:
+    """A stateful batch of ``task.num_envs`` episodes over the pure task, gym-style.
+
+    Holds the episodes in flight (:attr:`state`) and their generator (seeded with ``seed``) and
+    steps them with a :class:`Stepper` (``compile``, ``dynamic``). Attributes it does not have are
+    the task's (``env.obs_dim``, ``env.u_hover``, ``env.observe(...)``), as a gym wrapper forwards
+    them. Built with one reset, so the generator's stream starts after the first episodes' draw.
+    """
+
+    def __init__(self, task: HoverTask, seed: int = 0, compile: bool = False, dynamic: bool | None = False):
+        self.task = task
+        self.stepper = Stepper(task, compile, dynamic)
+        self.generator = torch.Generator(device=task.device)
+        self.seed(seed)
+        self.state: TaskState = self.reset()
+
+    _OWN = ("task", "stepper", "generator", "state")
+
+    def __getattr__(self, name: str) -> Any:
+        if name in TaskEnv._OWN:             # not yet set (during construction)
+            raise AttributeError(name)
+        return getattr(self.task, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        # a task setting written here would shadow the task's silently: refuse it by name
+        if name not in TaskEnv._OWN and not isinstance(getattr(type(self), name, None), property):
+            raise AttributeError(f"TaskEnv.{name}: not the env's own; set the task's (env.task.{name})")
+        object.__setattr__(self, name, value)
+
+    @property
+    def compiled(self) -> bool:
+        return self.stepper.compiled
+
+    @property
+    def episode_steps(self) -> int:
+        return self.task.episode_steps
+
+    @episode_steps.setter
+    def episode_steps(self, steps: int) -> None:      # the task's one setting that may change (a tensor)
+        self.task.episode_steps = steps
+
+    def seed(self, seed: int) -> None:
+        self.generator.manual_seed(int(seed))
+
+    def sample_initial(self, n: int | None = None, init: str | None = None) -> TaskState:
+        """``n`` initial states of the ``init`` distribution from this env's generator."""
+        return self.stepper.reset(self.generator, n, init)
+
+    def reset(self, mask: Tensor | None = None, state: TaskState | None = None, init: str | None = None
+              ) -> TaskState:
+        """Reset the environments where ``mask`` is true (all when ``None``).
+
+        ``state`` gives the states to start from (``[N, ...]``, only the masked rows are used);
+        otherwise they are drawn from the ``init`` distribution. Rows outside the mask keep their
+        values and their autograd history.
+        """
+        fresh = self.sample_initial(init=init) if state is None else state
+        self.state = fresh if mask is None else merge_states(mask, fresh, self.state)
+        return self.state
+
+    def step(self, action: Tensor, auto_reset: bool = True, grad: str | None = None) -> StepOutput:
+        """Advance every environment by one policy step under ``action`` ``[N, 4]`` (physical units).
+
+        With ``auto_reset`` the environments that crashed or reached the episode length start a new
+        episode (fresh draws from the task's initial distribution) while the others keep their
+        autograd history; the returned observation is then that of the new episode. ``grad`` is the
+        gradient mode of this step (``None``: the task's).
+        """
+        self.state, out = self.stepper.step(self.state, action, self.generator, grad, auto_reset=auto_reset)
+        return out
+
+    def state_snapshot(self) -> TaskState:
+        """A detached copy of the current state (what a checkpoint keeps of the episodes in flight)."""
+        return copy_state(self.state)
+
+    def restore_state(self, state: TaskState) -> None:
+        """Continue from a :meth:`state_snapshot`."""
+        self.state = self.task.conform_state(state)
+
+    def detach_(self) -> None:
+        """Cut the autograd history of the current state (start of a new training window)."""
+        self.state = detach_state(self.state)
