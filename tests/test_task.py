@@ -604,6 +604,27 @@ def test_the_task_holds_no_state_and_reset_and_step_change_nothing_in_it():
     assert _states_equal(a, b) and torch.equal(out_a.obs, out_b.obs)
 
 
+def test_a_window_start_carries_the_grad_flags_of_later_steps_and_changes_no_gradient():
+    """BPTT's compiled step sees one requires_grad pattern (dynamo guards on it): the window's start
+    gets the flags a step's output has; values and the action gradients stay the same."""
+    from quadtorch.tasks.runner import requires_grad_flags, with_requires_grad
+    task = make_task(num_envs=3, obs="features", grad="lagged").task
+    s0 = task.reset(torch.Generator().manual_seed(0))
+    u = (task.u_hover.expand(3, 4) + 0.1).requires_grad_()
+    s1, _ = task.step(s0, u, None, "lagged")
+    flags = requires_grad_flags(s1)
+    assert any(flags) and not all(flags) and not any(requires_grad_flags(s0))
+    marked = with_requires_grad(s0, flags)
+    assert requires_grad_flags(marked) == flags and _states_equal(marked, s0)
+    grads = []
+    for start in (s0, marked):
+        a = u.detach().clone().requires_grad_()
+        s, out = task.step(start, a, None, "lagged")
+        (out.reward.sum() + task.step(s, a * 1.01, None, "lagged")[1].reward.sum()).backward()
+        grads.append(a.grad)
+    assert torch.equal(grads[0], grads[1])
+
+
 def test_episode_generator_starts_where_a_stateful_batch_stands():
     """A loop's generator (BPTT, DAgger, pretraining) continues the stream a :class:`TaskEnv` of the same
     seed continues after its first reset: seeded runs keep their episodes."""

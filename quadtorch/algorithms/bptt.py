@@ -12,7 +12,8 @@ from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state
-from quadtorch.tasks.runner import Stepper, episode_generator
+from quadtorch.tasks.hover import _map_state
+from quadtorch.tasks.runner import Stepper, episode_generator, requires_grad_flags, with_requires_grad
 
 
 def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key: str = "algo.lr_schedule"):
@@ -90,6 +91,7 @@ class BPTT:
         self.stepper = Stepper(task, compile=bool(cfg.compile))
         self.generator = episode_generator(task, int(cfg.seed))
         self.state: TaskState | None = None       # the episodes in flight (None: start fresh ones)
+        self._grad_flags: dict[str, tuple[bool, ...]] = {}   # per gradient mode, see _like_later_steps
 
     # ------------------------------------------------------------------
     def act(self, obs: Tensor) -> Tensor:
@@ -116,6 +118,8 @@ class BPTT:
             state = detach_state(self.state)
         else:
             state = self.stepper.reset(self.generator)
+        if self.stepper.compiled:
+            state = self._like_later_steps(state, grad)
         obs = task.observe(state)
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
         alive = torch.ones(task.num_envs, dtype=torch.bool, device=task.device)
@@ -129,6 +133,17 @@ class BPTT:
             obs = out.obs
         self.state = state
         return ret
+
+    def _like_later_steps(self, state: TaskState, grad: str) -> TaskState:
+        """The window's start with ``requires_grad`` where a step's output has it, so that all its
+        steps run one compiled variant (:func:`~quadtorch.tasks.runner.with_requires_grad`); the flags
+        come from one eager step of one environment."""
+        if grad not in self._grad_flags:
+            probe = _map_state(lambda x: x[:1].detach(), state)
+            rng = torch.Generator(device=self.task.device).manual_seed(0)
+            nxt, _ = self.task.step(probe, self.policy(self.task.observe(probe)), rng, grad, auto_reset=False)
+            self._grad_flags[grad] = requires_grad_flags(nxt)
+        return with_requires_grad(state, self._grad_flags[grad])
 
     def warmup(self) -> None:
         """Run the compiled step forward and backward once per gradient mode (no parameter update)."""

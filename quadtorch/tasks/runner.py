@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, copy_state, detach_state, merge_states
+from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, _map_state, copy_state, detach_state, merge_states
 
 
 def raise_recompile_limit(limit: int = 256) -> None:
@@ -41,6 +41,26 @@ def episode_generator(task: HoverTask, seed: int) -> torch.Generator:
     g = torch.Generator(device=task.device).manual_seed(int(seed))
     task.draw_noise(task.num_envs, task.init, g)
     return g
+
+
+def requires_grad_flags(state: TaskState) -> tuple[bool, ...]:
+    """Which tensors of ``state`` carry autograd history, in field order."""
+    flags: list[bool] = []
+    _map_state(lambda x: flags.append(x.requires_grad) or x, state)
+    return tuple(flags)
+
+
+def with_requires_grad(state: TaskState, flags: tuple[bool, ...]) -> TaskState:
+    """``state`` whose tensors require grad where ``flags`` says (as leaves; the others as they are).
+
+    Dynamo guards on ``requires_grad``: the first step of a BPTT window starts from a state
+    without history and every later step from one with it, so without this a compiled step is
+    compiled twice (forward and backward each time). Values and parameter gradients are unchanged."""
+    it = iter(flags)
+
+    def mark(x: Tensor) -> Tensor:
+        return x.detach().requires_grad_() if next(it) and not x.requires_grad else x
+    return _map_state(mark, state)
 
 
 class Stepper:
