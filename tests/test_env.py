@@ -54,10 +54,10 @@ def test_partial_reset_mask_only_resets_those_envs():
     scale_before = env.batch.state.drag_scale.clone()
     assert env.batch.state.t.tolist() == [3, 3, 3, 3]
     mask = torch.tensor([True, False, True, False]).unsqueeze(-1)
-    # only the reset signal (and the done flags of the running envs, as torchrl expects): a "p"/"R"
-    # entry would be taken as a given reset state
+    # the reset signal beside the state reached (as a collector's auto-reset passes it): without
+    # set_state the "p"/"R" entries are not a state to start from, the masked envs draw fresh ones
     flags = {k: torch.zeros(4, 1, dtype=torch.bool) for k in ("done", "terminated", "truncated")}
-    out = env.reset(TensorDict({"_reset": mask, **flags}, batch_size=[4]))
+    out = env.reset(TensorDict({"_reset": mask, "p": td["p"], "R": td["R"], **flags}, batch_size=[4]))
     t = env.batch.state.t.tolist()
     assert t == [0, 3, 0, 3]
     p_after = env.batch.state.quad.p
@@ -75,23 +75,28 @@ def test_reset_with_given_state():
     c, s = 0.6, 0.8
     R = torch.stack((torch.eye(3), torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])))
     v = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.0, -1.0]])
-    td = env.reset(TensorDict({"p": p, "R": R, "v": v}, batch_size=[2]))
+    td = env.reset(TensorDict({"p": p, "R": R, "v": v}, batch_size=[2]), set_state=True)
     assert torch.equal(td["p"], p) and torch.equal(td["R"], R) and torch.equal(td["v"], v)
     assert torch.equal(env.batch.state.quad.p, p)
     assert torch.equal(td["omega"], torch.zeros(2, 3))
     assert torch.allclose(td["observation"][:, :3], 2 * (p - env.task.box_low) / (env.task.box_high - env.task.box_low) - 1)
     # partial reset with a given state only takes the masked rows
     td2 = env.reset(TensorDict({"p": p.flip(0), "R": R.flip(0), "_reset": torch.tensor([[False], [True]])},
-                               batch_size=[2]))
+                               batch_size=[2]), set_state=True)
     assert torch.equal(env.batch.state.quad.p, torch.stack((p[0], p[0])))
     assert torch.equal(td2["p"][1], p[0]) and torch.equal(td2["R"][1], R[0])
     assert env.batch.state.t.tolist() == [0, 0]
+    # torchrl's convention: without set_state a given state is ignored, fresh states are drawn
+    td3 = env.reset(TensorDict({"p": p, "R": R}, batch_size=[2]))
+    assert not torch.equal(td3["p"], p)
+    with pytest.raises(ValueError, match="set_state"):
+        env.reset(TensorDict({"p": p}, batch_size=[2]), set_state=True)
 
 
 def _grad_of_rewards(grad: str, n_steps: int = 4, obs: str = "state", with_obs: bool = False):
     env = _env(2, grad=grad, dtype=F64, obs=obs)
     td = env.reset(TensorDict({"p": torch.tensor([[0.0, 0.0, 0.5], [0.0, 0.0, 1.5]], dtype=F64),
-                               "R": torch.eye(3, dtype=F64).expand(2, 3, 3)}, batch_size=[2]))
+                               "R": torch.eye(3, dtype=F64).expand(2, 3, 3)}, batch_size=[2]), set_state=True)
     a0 = (env.task.u_hover + torch.tensor([2.0, 0.5, -0.3, 0.2], dtype=F64)).expand(2, 4).clone().requires_grad_()
     late = []
     for k in range(n_steps):

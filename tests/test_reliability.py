@@ -149,7 +149,7 @@ def test_torchrl_env_validates_what_comes_in():
     env = QuadrotorHoverEnv(num_envs=2)
     flip = torch.diag(torch.tensor([1.0, 1.0, -1.0])).expand(2, 3, 3)      # orthogonal, but a reflection
     with pytest.raises(ValueError, match="det R"):
-        env.reset(TensorDict({"p": torch.tensor([[0.0, 0.0, 1.0]] * 2), "R": flip}, batch_size=[2]))
+        env.reset(TensorDict({"p": torch.tensor([[0.0, 0.0, 1.0]] * 2), "R": flip}, batch_size=[2]), set_state=True)
     for bad in (torch.ones(2, 3, dtype=torch.bool), torch.ones(2, 1)):
         with pytest.raises(ValueError, match="_reset"):
             env.reset(TensorDict({"_reset": bad}, batch_size=[2]))

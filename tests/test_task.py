@@ -579,9 +579,9 @@ def test_snapshot_from_before_the_ref_field_unpickles_and_restores():
 
 # ------------------------------------------------------------------ the pure interface
 def _states_equal(a, b) -> bool:
-    from quadtorch.tasks.hover import _map_state
+    from quadtorch.tasks.hover import map_state
     same = []
-    _map_state(lambda x, y: same.append(torch.equal(x, y)) or x, a, b)
+    map_state(lambda x, y: same.append(torch.equal(x, y)) or x, a, b)
     return all(same)
 
 

@@ -11,8 +11,7 @@ from torch import Tensor
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
-from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state
-from quadtorch.tasks.hover import _map_state
+from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state, map_state
 from quadtorch.tasks.runner import Stepper, episode_generator, requires_grad_flags, with_requires_grad
 
 
@@ -139,7 +138,7 @@ class BPTT:
         steps run one compiled variant (:func:`~quadtorch.tasks.runner.with_requires_grad`); the flags
         come from one eager step of one environment."""
         if grad not in self._grad_flags:
-            probe = _map_state(lambda x: x[:1].detach(), state)
+            probe = map_state(lambda x: x[:1].detach(), state)
             rng = torch.Generator(device=self.task.device).manual_seed(0)
             nxt, _ = self.task.step(probe, self.policy(self.task.observe(probe)), rng, grad, auto_reset=False)
             self._grad_flags[grad] = requires_grad_flags(nxt)

@@ -26,15 +26,18 @@ class QuadrotorHoverEnv(EnvBase):
 
     With ``grad="simple"``, ``"lagged"`` or ``"full"`` the reward and the next observation keep their autograd
     history: gradients flow from rewards through :meth:`step` back to the actions, so a BPTT loop
-    can be written against this env. ``env.reset(td)`` with ``"p"``/``"R"`` (and optionally
-    ``"v"``/``"omega"``) starts the environments from those states; a ``"_reset"`` mask resets only
-    part of the batch.
+    can be written against this env. ``env.reset(td, set_state=True)`` with ``"p"``/``"R"`` (and
+    optionally ``"v"``/``"omega"``) starts the environments from those states, torchrl's convention
+    for an env that can set its state; without ``set_state`` a reset draws fresh initial states
+    whatever ``td`` holds (a collector's auto-reset passes the state reached). A ``"_reset"`` mask
+    resets only part of the batch.
 
     The env owns the episodes in flight, their generator (``seed``) and the compilation of the
     step (``compile``): a :class:`~quadtorch.tasks.runner.TaskEnv` (:attr:`batch`) over the pure task.
     """
 
     batch_locked = True
+    _supports_set_state = True      # reset(td, set_state=True) starts from td's "p", "R" ("v", "omega")
 
     def __init__(self, num_envs: int = 1, obs: str = "state", grad: str = "simple", device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32, seed: int = 0, randomize: bool = True,
@@ -91,7 +94,7 @@ class QuadrotorHoverEnv(EnvBase):
         q = state.quad
         return {"observation": obs, "p": q.p, "R": q.R, "v": q.v, "omega": q.omega}
 
-    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None, set_state: bool = False, **kwargs) -> TensorDictBase:
         t = self.task
         mask = None
         given = None
@@ -102,11 +105,11 @@ class QuadrotorHoverEnv(EnvBase):
                     raise ValueError(f"_reset: expected a bool mask of {t.num_envs} entries ([num_envs] or "
                                      f"[num_envs, 1]), got {mask.dtype} of shape {list(mask.shape)}")
                 mask = mask.reshape(t.num_envs)
-            if "p" in tensordict.keys() or "R" in tensordict.keys():
-                if "p" not in tensordict.keys() or "R" not in tensordict.keys():
-                    raise ValueError("reset: a given state needs both 'p' and 'R'")
-                given = t.state_from(tensordict.get("p"), tensordict.get("R"),
-                                     tensordict.get("v", None), tensordict.get("omega", None))
+        if set_state:
+            if tensordict is None or "p" not in tensordict.keys() or "R" not in tensordict.keys():
+                raise ValueError("reset(set_state=True): the tensordict needs the state to start from, 'p' and 'R'")
+            given = t.state_from(tensordict.get("p"), tensordict.get("R"),
+                                 tensordict.get("v", None), tensordict.get("omega", None))
         state = self.batch.reset(mask=mask, state=given)
         zeros = torch.zeros(t.num_envs, 1, dtype=torch.bool, device=t.device)
         out = self._observation_td(t.observe(state), state)

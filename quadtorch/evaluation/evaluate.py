@@ -136,7 +136,7 @@ class Evaluator:
         if init not in self._initial:
             task = self._task
             g = torch.Generator(device=task.device).manual_seed(int(self.cfg["seed"]) + DISTRIBUTIONS.index(init))
-            task.draw_noise(task.num_envs, "default", g)   # skipped, as the first draw has been since quadtorch began
+            task.draw_noise(task.num_envs, "default", g)   # one reset's draw skipped: the sets of every release
             self._initial[init] = self._stepper.reset(g, init=init)
         return self._initial[init]
 

@@ -141,7 +141,7 @@ def _number(cfg: Mapping[str, Any], key: str, prefix: str = "task", integer: boo
     return int(v) if integer else float(v)
 
 
-def _map_state(fn, state: TaskState, *others: TaskState) -> TaskState:
+def map_state(fn, state: TaskState, *others: TaskState) -> TaskState:
     """``fn`` over the tensors of a :class:`TaskState` (and the matching tensors of ``others``)."""
     quad = QuadState(*(fn(*xs) for xs in zip(state.quad, *(o.quad for o in others))))
     rest = [fn(*xs) for xs in zip(state[1:], *(o[1:] for o in others))]
@@ -152,7 +152,7 @@ def merge_states(mask: Tensor, new: TaskState, old: TaskState) -> TaskState:
     """Row-wise ``where(mask, new, old)`` over every tensor of a :class:`TaskState`."""
     def pick(a: Tensor, b: Tensor) -> Tensor:
         return torch.where(mask.reshape(mask.shape[0], *([1] * (a.dim() - 1))), a, b)
-    return _map_state(pick, new, old)
+    return map_state(pick, new, old)
 
 
 @register_task("hover")
@@ -700,14 +700,14 @@ class HoverTask:
             state = state._replace(wind=torch.zeros_like(ref.wind[:1]).expand(n, -1).clone())
         if state.vehicle is None:
             state = state._replace(vehicle=self._nominal_vehicle(n))
-        return _map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
+        return map_state(lambda x, r: x.to(device=r.device, dtype=r.dtype), state, ref)
 
 
 def copy_state(state: TaskState) -> TaskState:
     """A detached copy of ``state`` (for a checkpoint)."""
-    return _map_state(lambda x: x.detach().clone(), state)
+    return map_state(lambda x: x.detach().clone(), state)
 
 
 def detach_state(state: TaskState) -> TaskState:
     """``state`` without its autograd history (the start of a new training window)."""
-    return _map_state(lambda x: x.detach(), state)
+    return map_state(lambda x: x.detach(), state)

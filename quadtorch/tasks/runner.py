@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, _map_state, copy_state, detach_state, merge_states
+from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, copy_state, detach_state, map_state, merge_states
 
 
 def raise_recompile_limit(limit: int = 256) -> None:
@@ -46,7 +46,7 @@ def episode_generator(task: HoverTask, seed: int) -> torch.Generator:
 def requires_grad_flags(state: TaskState) -> tuple[bool, ...]:
     """Which tensors of ``state`` carry autograd history, in field order."""
     flags: list[bool] = []
-    _map_state(lambda x: flags.append(x.requires_grad) or x, state)
+    map_state(lambda x: flags.append(x.requires_grad) or x, state)
     return tuple(flags)
 
 
@@ -60,7 +60,7 @@ def with_requires_grad(state: TaskState, flags: tuple[bool, ...]) -> TaskState:
 
     def mark(x: Tensor) -> Tensor:
         return x.detach().requires_grad_() if next(it) and not x.requires_grad else x
-    return _map_state(mark, state)
+    return map_state(mark, state)
 
 
 class Stepper:
@@ -70,7 +70,8 @@ class Stepper:
     (:meth:`~quadtorch.tasks.HoverTask.step_core`, :meth:`~quadtorch.tasks.HoverTask.reset_from_noise`)
     are what ``torch.compile`` wraps. ``dynamic`` is ``torch.compile``'s: ``False`` specialises on the
     batch size (fastest), ``True`` compiles one kernel for every batch size. Eager and compiled
-    steppers give the same states from the same generator.
+    steppers draw the same numbers from a generator and give the same states up to float rounding
+    (the compiled kernels fuse and reorder operations).
     """
 
     def __init__(self, task: HoverTask, compile: bool = False, dynamic: bool | None = False):
