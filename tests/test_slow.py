@@ -1,4 +1,4 @@
-"""Long training checks (opt-in: ``python -m pytest -m slow``; about 10 minutes on 2 CPU cores).
+"""Long checks (opt-in: ``python -m pytest -m slow``; about 10 minutes on 2 CPU cores): training runs and a compile check.
 
 They train with the shipped configs and check the results that docs/results.md reports. Only
 returns and success rates are asserted (the evaluation set is fixed and training is
@@ -52,3 +52,33 @@ def test_fault_injection_loses_no_data(tmp_path):
     report = main(["kills=2", f"out={tmp_path}"])
     assert report["lost_data"] == 0
     assert report["counts"].get("resumed exactly", 0) >= 3 and report["counts"].get("refused", 0) >= 6
+
+
+def test_compiled_stepper_equals_eager_and_bptt_compiles_its_step_once():
+    """The loop owner's compiled step (``Stepper(compile=True)``) gives the eager step's returns and
+    gradients (to float rounding), and a BPTT window compiles the training step once: its first
+    step, from a state without history, runs the variant of the later ones (no recompilation)."""
+    import torch
+
+    from quadtorch.algorithms.bptt import BPTT
+    from quadtorch.config import make_task
+    from quadtorch.training import build_policy
+
+    torch._dynamo.reset()
+    results = {}
+    for compile_ in (False, True):
+        cfg = load_config([f"compile={str(compile_).lower()}", "num_envs=8", "task.sim_dt=0.005", "algo.window=6",
+                           "policy.hidden=[16,16]"])
+        task = make_task(cfg, grad=cfg.algo.grad)
+        torch.manual_seed(0)
+        algo = BPTT(cfg, task, build_policy(cfg, task))
+        with torch._dynamo.config.patch(error_on_recompile=compile_):
+            rets = []
+            for _ in range(2):                   # two windows: fresh states each time
+                ret = algo.rollout()
+                (-ret.mean()).backward()
+                rets.append(ret.detach())
+        grads = torch.cat([p.grad.flatten() for p in algo.policy.parameters()])
+        results[compile_] = (torch.stack(rets), grads)
+    torch.testing.assert_close(results[True][0], results[False][0], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(results[True][1], results[False][1], rtol=1e-3, atol=1e-5)
