@@ -211,17 +211,17 @@ class HoverTask:
         self.schedule = delay_schedule(self.delay, self.dt, self.sim_dt)
         self.dynamics = QuadrotorDynamics(self.params, self.schedule, grad)
         self.episode = EpisodeLength(int(task_cfg["episode_steps"]), self.device)
-        self.randomize = bool(task_cfg["randomize"] if randomize is None else randomize)
+        randomize = bool(task_cfg["randomize"] if randomize is None else randomize)
         rnd = task_cfg["randomization"]
-        self.scales = ThrustDragRandomization.from_config(rnd, self.randomize)
-        self.thrust_range, self.drag_range = self.scales.thrust_scale, self.scales.drag_scale
+        self.scales = ThrustDragRandomization.from_config(rnd, randomize)
         vehicle = VehicleRandomization.from_config(rnd, self.sim_dt)
-        self.vehicle_rand = vehicle if self.randomize else VehicleRandomization()
+        self.vehicle_rand = vehicle if randomize else VehicleRandomization()
         heaviest = self.params.mass * self.params.gravity * self.vehicle_rand.mass_scale[1]
-        lift = 4 * self.params.max_rotor_thrust * (self.thrust_range[0] if self.randomize else 1.0)
+        weakest = self.scales.thrust_scale[0] if randomize else 1.0
+        lift = 4 * self.params.max_rotor_thrust * weakest
         if lift <= heaviest:
             key = "task.randomization.mass_scale" if self.vehicle_rand.mass_scale[1] > 1.0 else \
-                "task.randomization.thrust_scale" if self.randomize and self.thrust_range[0] < 1.0 else "quadrotor.thrust_max"
+                "task.randomization.thrust_scale" if weakest < 1.0 else "quadrotor.thrust_max"
             raise ConfigError(key, f"four rotors give at most {lift:.3g} N, which cannot lift the "
                                    f"{heaviest:.3g} N vehicle")
         self._check_randomized_rate_loop()
