@@ -26,6 +26,12 @@ def test_video_has_one_frame_per_period_and_the_plotted_vehicles(tmp_path, task)
     assert frames.shape[0] == math.ceil(51 / 2) and frames.shape[-1] == 3      # 50 Hz steps at 25 fps
     assert frames.shape[1] > 100 and frames.shape[2] > 100
     assert frames[0].std() > 0 and not (frames[0] == frames[-1]).all()       # the vehicles moved
+    # each frame redraws its moving artists on the static background: both panels change, not the clock alone
+    top = frames.shape[1] // 8
+    left, right = frames[:, top:, : frames.shape[2] // 2], frames[:, top:, frames.shape[2] // 2:]
+    def moved(panel):                        # share of pixels that changed clearly between first and last frame
+        return (abs(panel[0].astype(float) - panel[-1].astype(float)).max(-1) > 60).mean()
+    assert moved(left) > 1e-3 and moved(right) > 1e-3
     # and into TensorBoard: every 5th frame at half the size, an animated gif (10 fps of 25)
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     from torch.utils.tensorboard import SummaryWriter

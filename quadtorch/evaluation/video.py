@@ -86,6 +86,15 @@ def trajectory_video(result: EvalResult, path: str | Path, dt: float, goal=None,
     options = dict(fps=fps, codec="libx264", macro_block_size=1) if out.suffix == ".mp4" else \
         dict(duration=1000.0 / fps, loop=0)
 
+    # The axes, panes, ticks and the fixed goal or reference are drawn once; each frame restores
+    # that background and draws only the moving artists on it (a full 3D redraw per frame costs
+    # most of the video's time).
+    moving = [*trails, *arms_x, *arms_y, *dots, clock]
+    for artist in moving:
+        artist.set_animated(True)
+    fig.canvas.draw()
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+
     def write(tmp: Path) -> None:                 # frames go to the encoder one by one, not held in memory
         with imageio.get_writer(tmp, **options) as writer:
             for s in steps:
@@ -100,7 +109,9 @@ def trajectory_video(result: EvalResult, path: str | Path, dt: float, goal=None,
                 down = int((s >= crash_at).sum())
                 clock.set_text(f"{title + '   ' if title else ''}t = {s * dt:4.1f} s"
                                + (f"   ({down} crashed)" if down else ""))
-                fig.canvas.draw()
+                fig.canvas.restore_region(background)
+                for artist in moving:
+                    fig.draw_artist(artist)
                 writer.append_data(np.asarray(fig.canvas.buffer_rgba())[..., :3])
     try:
         return write_atomic(out, write)
