@@ -400,3 +400,42 @@ def test_skew_ref_sanity():
     w = torch.tensor([1.0, 2.0, 3.0], dtype=F64)
     x = torch.tensor([-0.5, 0.1, 2.0], dtype=F64)
     assert torch.allclose(skew_ref(w) @ x, torch.linalg.cross(w, x))
+
+
+# ------------------------------------------------------------------------------- compiled blocks
+def _block_case(P, n=8, seed=3):
+    """A randomised batch (vehicle scales, wind, thrust and drag scales) and two commands."""
+    g = torch.Generator().manual_seed(seed)
+    s = random_full_state(n, P, seed)
+    u = lambda: torch.cat((9.81 + torch.randn(n, 1, generator=g, dtype=F64), torch.randn(n, 3, generator=g, dtype=F64)), -1)
+    Ps = P.scaled(1 + 0.2 * torch.rand(n, 1, generator=g, dtype=F64), 1 + 0.2 * torch.rand(n, 3, generator=g, dtype=F64),
+                  1 + 0.2 * torch.rand(n, 1, generator=g, dtype=F64), 1 + 0.2 * torch.rand(n, 3, generator=g, dtype=F64))
+    ts = 1 + 0.05 * torch.randn(n, 1, generator=g, dtype=F64)
+    ds = 1 + 0.2 * torch.rand(n, 3, generator=g, dtype=F64)
+    ext = 0.3 * torch.randn(n, 3, generator=g, dtype=F64)
+    split = torch.randint(0, 12, (n,), generator=g)
+    return s, u(), u(), split, ts, ds, Ps, ext
+
+
+def test_compiled_interval_runs_blocks_as_one_reused_region_with_the_eager_values(params64):
+    """Compiled, a control interval runs its integration steps as blocks of one nested compile region
+    (compile time of one block, not of every step unrolled): 11 steps are two calls of the region
+    plus one step inline, in both interval kinds, and the traced graph gives the eager values (float64).
+    The compiled gradients: tests/test_slow.py (inductor)."""
+    from torch._dynamo.testing import EagerAndRecordGraphs
+
+    from quadtorch.dynamics.full import full_interval_split
+
+    s, before, after, split, ts, ds, Ps, ext = _block_case(params64)
+    both = lambda *a: (*full_interval(*a[:8]), *sum(full_interval_split(*a[:1], *a[8:]), ()))
+    args = (s, before, 11, ts, ds, Ps, 0.001, ext, before, after, split, 11, ts, ds, Ps, 0.001, ext)
+    torch._dynamo.reset()
+    rec = EagerAndRecordGraphs()
+    out = torch.compile(both, backend=rec, fullgraph=True)(*args)
+    (graph,) = rec.graphs
+    calls = [n for n in graph.graph.nodes if n.op == "call_function" and "invoke_subgraph" in str(n.target)]
+    assert len(calls) == 4                                   # 2 blocks per interval
+    assert len({n.args[0].target for n in calls}) == 2       # one region per interval kind, reused
+    for x, y in zip(out, both(*args)):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+    torch._dynamo.reset()

@@ -82,3 +82,32 @@ def test_compiled_stepper_equals_eager_and_bptt_compiles_its_step_once():
         results[compile_] = (torch.stack(rets), grads)
     torch.testing.assert_close(results[True][0], results[False][0], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(results[True][1], results[False][1], rtol=1e-3, atol=1e-5)
+
+
+def test_inductor_compiled_interval_blocks_give_the_eager_values_and_gradients(params64):
+    """The compiled control interval with a per-environment split (blocks of one nested compile
+    region, compiled by inductor, forward and backward) gives the eager values and full-model
+    gradients in float64, with a randomised vehicle and wind (the trace of both interval kinds:
+    tests/test_dynamics.py)."""
+    import torch
+
+    from test_dynamics import _block_case
+
+    from quadtorch.dynamics import QuadState
+    from quadtorch.dynamics.full import full_interval_split
+
+    s, before, after, split, ts, ds, Ps, ext = _block_case(params64)
+
+    def outputs(fn):
+        leaves = [t.clone().requires_grad_(True) for t in (s.p, s.R, s.v, s.omega, before, after)]
+        end, mid = fn(QuadState(*leaves[:4], s.motor, s.acc), leaves[4], leaves[5], split, 10, ts, ds, Ps, 0.001, ext)
+        outs = [*end, *mid]
+        loss = sum((o * torch.linspace(0.5, 1.5, o.numel(), dtype=o.dtype).reshape(o.shape)).sum() for o in outs)
+        return [o.detach() for o in outs] + list(torch.autograd.grad(loss, leaves))
+
+    ref = outputs(full_interval_split)
+    torch._dynamo.reset()
+    got = outputs(torch.compile(full_interval_split, fullgraph=True))
+    for x, y in zip(got, ref):
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
+    torch._dynamo.reset()

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from quadtorch.dynamics.params import QuadrotorParams
-from quadtorch.utils.rotations import cross, exp_so3, mat_t_vec, matmul3, matvec
+from quadtorch.utils.rotations import _SMALL_ANGLE_SQ
 
 
 class QuadState(NamedTuple):
@@ -30,16 +30,105 @@ class QuadState(NamedTuple):
         return QuadState(*(t.detach() for t in self))
 
 
+# The model runs on the components of the state, each an ``[N]`` tensor ("structure of arrays"):
+# every operation then is one element-wise loop over the batch, which torch.compile fuses into a
+# few vectorised loops, where the ``[N, 3]`` / ``[N, 3, 3]`` layout of ``QuadState`` leaves inner
+# loops over 3 elements (measured in docs/benchmarks.md). The state is unpacked once per control
+# interval and packed again at its end.
+
+def _last(x):
+    """A per-vehicle scalar (float, ``[]``, or ``[N, 1]`` where randomised) broadcastable to ``[N]``."""
+    return x[..., 0] if isinstance(x, Tensor) and x.dim() > 1 else x
+
+
+def _unpack(state: QuadState) -> tuple:
+    p, R, v, omega, motor, acc = state
+    return (p.unbind(-1), tuple(r.unbind(-1) for r in R.unbind(-2)), v.unbind(-1), omega.unbind(-1),
+            motor.unbind(-1), acc.unbind(-1))
+
+
+def _pack(x: tuple) -> QuadState:
+    p, R, v, omega, motor, acc = x
+    return QuadState(torch.stack(p, -1), torch.stack([torch.stack(r, -1) for r in R], -2), torch.stack(v, -1),
+                     torch.stack(omega, -1), torch.stack(motor, -1), torch.stack(acc, -1))
+
+
+class _Controller(NamedTuple):
+    """The rate controller's model of the vehicle, as components."""
+
+    C: QuadrotorParams
+    J: tuple
+    K: tuple                 # rate gains
+    A_inv: tuple             # mixer rows
+    mass: Tensor | float
+
+
+class _Vehicle(NamedTuple):
+    """The constants of one interval's integration steps, as components (read once per interval)."""
+
+    P: QuadrotorParams       # the simulated vehicle (its float bounds and constants)
+    J: tuple                 # inertia per body axis
+    J_inv: tuple
+    A: tuple                 # allocation matrix, rows: rotor thrusts -> [f_T, tau_x, tau_y, tau_z]
+    directions: tuple
+    kf_s: Tensor             # thrust coefficient x the episode's thrust scale [N]
+    kd: tuple                # drag coefficient x the episode's drag scale, per body axis
+    mass: Tensor | float
+    tau: Tensor | float      # motor time constant
+    decay: Tensor | float    # exp(-dt / tau)
+    external: tuple | None   # extra world-frame acceleration per axis
+    ctrl: _Controller
+
+
+def _axes(x: Tensor) -> tuple:
+    return x.unbind(-1)
+
+
+def _controller(C: QuadrotorParams) -> _Controller:
+    return _Controller(C, _axes(C.inertia), _axes(C.rate_gains), tuple(r.unbind(-1) for r in C.allocation_inv),
+                       _last(C.mass))
+
+
+def _vehicle(P: QuadrotorParams, thrust_scale: Tensor, drag_scale: Tensor, dt: float, external: Tensor | None
+             ) -> _Vehicle:
+    tau = _last(P.motor_time_constant)
+    decay = torch.exp(-dt / tau) if isinstance(tau, Tensor) else math.exp(-dt / tau)
+    return _Vehicle(P, _axes(P.inertia), _axes(P.inertia_inv), tuple(r.unbind(-1) for r in P.allocation),
+                    _axes(P.directions), P.thrust_coefficient * _last(thrust_scale),
+                    _axes(P.drag_coefficient * drag_scale), _last(P.mass), tau, decay,
+                    None if external is None else _axes(external),
+                    _controller(P if P.controller is None else P.controller))
+
+
+def _cross(a, b) -> tuple:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
+def _dot(row, x):
+    out = row[0] * x[0]
+    for j in range(1, len(x)):
+        out = out + row[j] * x[j]
+    return out
+
+
+def _rows(M: tuple, x) -> tuple:
+    """``M @ x`` for a constant matrix given as rows of components."""
+    return tuple(_dot(row, x) for row in M)
+
+
+def _rate_controller(omega, c_cmd, omega_cmd, C: _Controller) -> tuple:
+    """Body-rate controller and motor mixer on components: the commanded rotor speeds (4 ``[N]``)."""
+    J, K, P = C.J, C.K, C.C
+    gyro = _cross(omega, tuple(J[i] * omega[i] for i in range(3)))
+    wrench = (c_cmd * C.mass,) + tuple(J[i] * K[i] * (omega_cmd[i] - omega[i]) + gyro[i] for i in range(3))
+    f_cmd = _rows(C.A_inv, wrench)                                       # A^-1 wrench
+    return tuple(torch.clamp(torch.sqrt(torch.clamp(f, P.thrust_min, P.thrust_max) / P.thrust_coefficient),
+                             P.motor_speed_min, P.motor_speed_max) for f in f_cmd)
+
+
 def rate_controller(omega: Tensor, c_cmd: Tensor, omega_cmd: Tensor, P: QuadrotorParams) -> Tensor:
     """Body-rate controller and motor mixer: returns the commanded rotor speeds ``[N, 4]``."""
-    J = P.inertia
-    Jw = J * omega
-    tau = J * P.rate_gains * (omega_cmd - omega) + cross(omega, Jw)
-    wrench = torch.cat((c_cmd * P.mass, tau), dim=-1)                     # [N, 4]
-    f_cmd = (wrench.unsqueeze(-2) * P.allocation_inv).sum(-1)              # A^-1 wrench
-    f_cmd = torch.clamp(f_cmd, P.thrust_min, P.thrust_max)
-    w_cmd = torch.sqrt(f_cmd / P.thrust_coefficient)
-    return torch.clamp(w_cmd, P.motor_speed_min, P.motor_speed_max)
+    return torch.stack(_rate_controller(omega.unbind(-1), c_cmd[..., 0], omega_cmd.unbind(-1), _controller(P)), -1)
 
 
 def rotor_wrench(motor: Tensor, thrust_scale: Tensor, P: QuadrotorParams) -> Tensor:
@@ -48,44 +137,69 @@ def rotor_wrench(motor: Tensor, thrust_scale: Tensor, P: QuadrotorParams) -> Ten
     return (f.unsqueeze(-2) * P.allocation).sum(-1)                        # A f
 
 
+def _exp_so3(phi) -> tuple:
+    """Rodrigues' formula on components: ``exp([phi]x)`` as 3 rows of 3 (see rotations.exp_so3)."""
+    theta_sq = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    small = theta_sq < _SMALL_ANGLE_SQ
+    safe_sq = torch.where(small, torch.ones_like(theta_sq), theta_sq)
+    theta = torch.sqrt(safe_sq)
+    a = torch.where(small, 1.0 - theta_sq / 6.0, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta_sq / 24.0, (1.0 - torch.cos(theta)) / safe_sq)
+    x, y, z = phi
+    # I + a [phi]x + b [phi]x^2, with [phi]x^2 = phi phi^T - |phi|^2 I
+    return ((1.0 - b * (y * y + z * z), b * (x * y) - a * z, b * (x * z) + a * y),
+            (b * (x * y) + a * z, 1.0 - b * (x * x + z * z), b * (y * z) - a * x),
+            (b * (x * z) - a * y, b * (y * z) + a * x, 1.0 - b * (x * x + y * y)))
+
+
+def _matmul(A, B) -> tuple:
+    return tuple(tuple(A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)) for i in range(3))
+
+
+def _substep(x: tuple, c_cmd, omega_cmd, V: _Vehicle, dt: float) -> tuple:
+    """One integration step on components (the order of SPEC.md, see :func:`full_substep`)."""
+    p, R, v, omega, w, _ = x
+    P = V.P
+    # 1. low-level controller (with its own model of the vehicle where that is randomised)
+    w_cmd = _rate_controller(omega, c_cmd, omega_cmd, V.ctrl)
+    # 2. rotor thrusts from the current rotor speeds (randomised thrust coefficient)
+    f_T, tau_x, tau_y, tau_z = _rows(V.A, tuple(V.kf_s * w[r] * w[r] for r in range(4)))
+    # 3. body-frame drag (randomised per axis): v_B = R^T v
+    v_B = tuple(R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3))
+    f_body = tuple(-V.kd[i] * v_B[i] * torch.abs(v_B[i]) for i in range(3))
+    f_body = (f_body[0], f_body[1], f_body[2] + f_T)
+    # rotor reaction torque from the rotor acceleration
+    tau_rotor_z = P.rotor_inertia * _dot(V.directions, tuple((w_cmd[r] - w[r]) / V.tau for r in range(4)))
+    # 4. rigid body
+    acc = tuple(_dot(R[i], f_body) / V.mass for i in range(3))
+    acc = (acc[0], acc[1], acc[2] - P.gravity)
+    if V.external is not None:
+        acc = tuple(acc[i] + V.external[i] for i in range(3))
+    gyro = _cross(omega, tuple(V.J[i] * omega[i] for i in range(3)))
+    torque = (tau_x - gyro[0], tau_y - gyro[1], tau_z - gyro[2] + tau_rotor_z)
+    omega_dot = tuple(V.J_inv[i] * torque[i] for i in range(3))
+    p_next = tuple(p[i] + dt * v[i] for i in range(3))
+    R_next = _matmul(R, _exp_so3(tuple(dt * o for o in omega)))
+    v_next = tuple(v[i] + dt * acc[i] for i in range(3))
+    omega_next = tuple(omega[i] + dt * omega_dot[i] for i in range(3))
+    # 5. exact first-order rotor step
+    w_next = tuple(torch.clamp(w_cmd[r] + (w[r] - w_cmd[r]) * V.decay, P.motor_speed_min, P.motor_speed_max)
+                   for r in range(4))
+    return p_next, R_next, v_next, omega_next, w_next, acc
+
+
 def full_substep(state: QuadState, command: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
                  P: QuadrotorParams, dt: float, external: Tensor | None = None) -> QuadState:
     """Advance the full model by one integration step ``dt`` under ``command = [c, wx, wy, wz]``;
     ``external`` ``[N, 3]``: an extra world-frame acceleration (wind), ``None`` for none."""
-    p, R, v, omega, w, _ = state
-    c_cmd = command[..., :1]
-    omega_cmd = command[..., 1:]
-    # 1. low-level controller (with its own model of the vehicle where that is randomised)
-    w_cmd = rate_controller(omega, c_cmd, omega_cmd, P if P.controller is None else P.controller)
-    # 2. rotor thrusts from the current rotor speeds (randomised thrust coefficient)
-    wrench = rotor_wrench(w, thrust_scale, P)
-    f_T = wrench[..., :1]
-    tau = wrench[..., 1:]
-    # 3. body-frame drag (randomised per axis)
-    v_B = mat_t_vec(R, v)
-    f_drag = -(P.drag_coefficient * drag_scale) * v_B * torch.abs(v_B)
-    # rotor reaction torque from the rotor acceleration
-    dw = (w_cmd - w) / P.motor_time_constant
-    tau_rotor_z = P.rotor_inertia * (dw * P.directions).sum(-1, keepdim=True)
-    tau_rotor = torch.cat((torch.zeros_like(tau_rotor_z), torch.zeros_like(tau_rotor_z), tau_rotor_z), dim=-1)
-    # 4. rigid body
-    f_body = f_drag + torch.cat((torch.zeros_like(f_T), torch.zeros_like(f_T), f_T), dim=-1)
-    acc = matvec(R, f_body) / P.mass
-    acc = torch.cat((acc[..., :2], acc[..., 2:] - P.gravity), dim=-1)
-    if external is not None:
-        acc = acc + external
-    J = P.inertia
-    omega_dot = P.inertia_inv * (tau - cross(omega, J * omega) + tau_rotor)
-    p_next = p + dt * v
-    R_next = matmul3(R, exp_so3(dt * omega))
-    v_next = v + dt * acc
-    omega_next = omega + dt * omega_dot
-    # 5. exact first-order rotor step
-    tau_m = P.motor_time_constant
-    decay = torch.exp(-dt / tau_m) if isinstance(tau_m, Tensor) else math.exp(-dt / tau_m)
-    w_next = w_cmd + (w - w_cmd) * decay
-    w_next = torch.clamp(w_next, P.motor_speed_min, P.motor_speed_max)
-    return QuadState(p_next, R_next, v_next, omega_next, w_next, acc)
+    c = command.unbind(-1)
+    return _pack(_substep(_unpack(state), c[0], c[1:], _vehicle(P, thrust_scale, drag_scale, dt, external), dt))
+
+
+def _reorthonormalize(R) -> tuple:
+    RtR = tuple(tuple(R[0][i] * R[0][j] + R[1][i] * R[1][j] + R[2][i] * R[2][j] for j in range(3)) for i in range(3))
+    RRtR = _matmul(R, RtR)
+    return tuple(tuple(1.5 * R[i][j] - 0.5 * RRtR[i][j] for j in range(3)) for i in range(3))
 
 
 def reorthonormalize(R: Tensor) -> Tensor:
@@ -95,15 +209,60 @@ def reorthonormalize(R: Tensor) -> Tensor:
     ``R R^T - I`` grows systematically (about 4e-4 after 10 s at 1 kHz). This step removes the
     drift quadratically and is the identity (value and tangent-space derivative) on SO(3).
     """
-    return 1.5 * R - 0.5 * matmul3(R, matmul3(R.transpose(-1, -2), R))
+    return torch.stack([torch.stack(r, -1) for r in _reorthonormalize(tuple(r.unbind(-1) for r in R.unbind(-2)))], -2)
+
+
+# A control interval is a few dozen integration steps. Compiled, they run as blocks of ``_BLOCK``
+# steps, one region (``torch.compiler.nested_compile_region``) that inductor compiles once and
+# calls once per block: compile time of one block instead of all steps unrolled, and each call a
+# few fused loops over the batch. Eager, the region is a plain function call.
+_BLOCK = 5
+
+
+def _steps(x: tuple, c_cmd, omega_cmd, V: _Vehicle, dt: float, n: int) -> tuple:
+    for _ in range(n):
+        x = _substep(x, c_cmd, omega_cmd, V, dt)
+    return x
+
+
+def _steps_split(x: tuple, mid: tuple | None, rel: Tensor, before: tuple, after: tuple, V: _Vehicle, dt: float,
+                 n: int) -> tuple:
+    """``n`` steps whose command is ``before`` while ``k < rel`` and ``after`` from then on; ``mid``
+    (where kept) takes the state at step ``k == rel``."""
+    for k in range(n):
+        if mid is not None:
+            mid = _tree_where(rel == k, x, mid)
+        now = rel > k
+        c = tuple(torch.where(now, b, a) for b, a in zip(before, after))
+        x = _substep(x, c[0], c[1:], V, dt)
+    return x, mid
+
+
+_steps_region = torch.compiler.nested_compile_region(_steps)
+_steps_split_region = torch.compiler.nested_compile_region(_steps_split)
+
+
+def _fresh(tree):
+    """A copy of every tensor of ``tree`` where compiling: a region's inputs must not alias one
+    another (the components are views of one tensor)."""
+    if not torch.compiler.is_compiling():
+        return tree
+    if isinstance(tree, tuple):
+        items = tuple(_fresh(t) for t in tree)
+        return type(tree)(*items) if hasattr(tree, "_fields") else items
+    return tree.clone() if isinstance(tree, Tensor) else tree
 
 
 def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_scale: Tensor,
                   drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None = None) -> QuadState:
     """``n_substeps`` full-model steps under one constant command (attitude re-orthonormalised at the end)."""
-    for _ in range(n_substeps):
-        state = full_substep(state, command, thrust_scale, drag_scale, P, dt, external)
-    return state._replace(R=reorthonormalize(state.R))
+    V = _fresh(_vehicle(P, thrust_scale, drag_scale, dt, external))
+    c = _fresh(command.unbind(-1))
+    x = _fresh(_unpack(state))
+    for _ in range(n_substeps // _BLOCK):
+        x = _steps_region(x, c[0], c[1:], V, dt, _BLOCK)
+    x = _steps(x, c[0], c[1:], V, dt, n_substeps % _BLOCK)
+    return _pack(x[:1] + (_reorthonormalize(x[1]),) + x[2:])
 
 
 def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: Tensor, n_substeps: int,
@@ -115,11 +274,19 @@ def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: 
     rest on ``after`` (a command delay drawn per episode). Returns the state at the end of the
     interval (attitude re-orthonormalised) and, with ``keep_split`` (what the surrogate backward
     needs), the state each environment had at its split (else ``None``)."""
-    mid = state if keep_split else None
-    for j in range(n_substeps):
-        if j and keep_split:
-            at = split == j
-            mid = QuadState(*(torch.where(at.reshape(-1, *[1] * (a.dim() - 1)), a, b) for a, b in zip(state, mid)))
-        command = torch.where((split > j).unsqueeze(-1), before, after)
-        state = full_substep(state, command, thrust_scale, drag_scale, P, dt, external)
-    return state._replace(R=reorthonormalize(state.R)), mid
+    V = _fresh(_vehicle(P, thrust_scale, drag_scale, dt, external))
+    before, after = _fresh(before.unbind(-1)), _fresh(after.unbind(-1))
+    x = _fresh(_unpack(state))
+    mid = _fresh(x) if keep_split else None
+    j = 0
+    while j < n_substeps:
+        n = min(_BLOCK, n_substeps - j)
+        x, mid = (_steps_split_region if n == _BLOCK else _steps_split)(x, mid, split - j, before, after, V, dt, n)
+        j += n
+    return _pack(x[:1] + (_reorthonormalize(x[1]),) + x[2:]), None if mid is None else _pack(mid)
+
+
+def _tree_where(mask: Tensor, a, b):
+    if isinstance(a, tuple):
+        return tuple(_tree_where(mask, x, y) for x, y in zip(a, b))
+    return torch.where(mask, a, b)
