@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from quadtorch.dynamics.params import QuadrotorParams
-from quadtorch.utils.rotations import _SMALL_ANGLE_SQ
+from quadtorch.utils.rotations import _rodrigues_coefficients
 
 
 class QuadState(NamedTuple):
@@ -139,12 +139,7 @@ def rotor_wrench(motor: Tensor, thrust_scale: Tensor, P: QuadrotorParams) -> Ten
 
 def _exp_so3(phi) -> tuple:
     """Rodrigues' formula on components: ``exp([phi]x)`` as 3 rows of 3 (see rotations.exp_so3)."""
-    theta_sq = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
-    small = theta_sq < _SMALL_ANGLE_SQ
-    safe_sq = torch.where(small, torch.ones_like(theta_sq), theta_sq)
-    theta = torch.sqrt(safe_sq)
-    a = torch.where(small, 1.0 - theta_sq / 6.0, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta_sq / 24.0, (1.0 - torch.cos(theta)) / safe_sq)
+    a, b = _rodrigues_coefficients(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
     x, y, z = phi
     # I + a [phi]x + b [phi]x^2, with [phi]x^2 = phi phi^T - |phi|^2 I
     return ((1.0 - b * (y * y + z * z), b * (x * y) - a * z, b * (x * z) + a * y),
