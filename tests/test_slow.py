@@ -1,4 +1,4 @@
-"""Long checks (opt-in: ``python -m pytest -m slow``; about 10 minutes on 2 CPU cores): training runs and a compile check.
+"""Long checks (opt-in: ``python -m pytest -m slow``): training runs and inductor compile checks.
 
 They train with the shipped configs and check the results that docs/results.md reports. Only
 returns and success rates are asserted (the evaluation set is fixed and training is

@@ -41,10 +41,19 @@ def _last(x):
     return x[..., 0] if isinstance(x, Tensor) and x.dim() > 1 else x
 
 
+def _axes(x: Tensor) -> tuple:
+    """The components of ``[..., k]`` along its last axis."""
+    return x.unbind(-1)
+
+
+def _matrix(M: Tensor) -> tuple:
+    """The rows of ``[..., r, c]``, each a tuple of its components."""
+    return tuple(_axes(row) for row in M.unbind(-2))
+
+
 def _unpack(state: QuadState) -> tuple:
     p, R, v, omega, motor, acc = state
-    return (p.unbind(-1), tuple(r.unbind(-1) for r in R.unbind(-2)), v.unbind(-1), omega.unbind(-1),
-            motor.unbind(-1), acc.unbind(-1))
+    return _axes(p), _matrix(R), _axes(v), _axes(omega), _axes(motor), _axes(acc)
 
 
 def _pack(x: tuple) -> QuadState:
@@ -80,12 +89,8 @@ class _Vehicle(NamedTuple):
     ctrl: _Controller
 
 
-def _axes(x: Tensor) -> tuple:
-    return x.unbind(-1)
-
-
 def _controller(C: QuadrotorParams) -> _Controller:
-    return _Controller(C, _axes(C.inertia), _axes(C.rate_gains), tuple(r.unbind(-1) for r in C.allocation_inv),
+    return _Controller(C, _axes(C.inertia), _axes(C.rate_gains), _matrix(C.allocation_inv),
                        _last(C.mass))
 
 
@@ -93,7 +98,7 @@ def _vehicle(P: QuadrotorParams, thrust_scale: Tensor, drag_scale: Tensor, dt: f
              ) -> _Vehicle:
     tau = _last(P.motor_time_constant)
     decay = torch.exp(-dt / tau) if isinstance(tau, Tensor) else math.exp(-dt / tau)
-    return _Vehicle(P, _axes(P.inertia), _axes(P.inertia_inv), tuple(r.unbind(-1) for r in P.allocation),
+    return _Vehicle(P, _axes(P.inertia), _axes(P.inertia_inv), _matrix(P.allocation),
                     _axes(P.directions), P.thrust_coefficient * _last(thrust_scale),
                     _axes(P.drag_coefficient * drag_scale), _last(P.mass), tau, decay,
                     None if external is None else _axes(external),
@@ -128,7 +133,7 @@ def _rate_controller(omega, c_cmd, omega_cmd, C: _Controller) -> tuple:
 
 def rate_controller(omega: Tensor, c_cmd: Tensor, omega_cmd: Tensor, P: QuadrotorParams) -> Tensor:
     """Body-rate controller and motor mixer: returns the commanded rotor speeds ``[N, 4]``."""
-    return torch.stack(_rate_controller(omega.unbind(-1), c_cmd[..., 0], omega_cmd.unbind(-1), _controller(P)), -1)
+    return torch.stack(_rate_controller(_axes(omega), c_cmd[..., 0], _axes(omega_cmd), _controller(P)), -1)
 
 
 def rotor_wrench(motor: Tensor, thrust_scale: Tensor, P: QuadrotorParams) -> Tensor:
@@ -147,8 +152,12 @@ def _exp_so3(phi) -> tuple:
             (b * (x * z) - a * y, b * (y * z) + a * x, 1.0 - b * (x * x + y * y)))
 
 
+def _transpose(M) -> tuple:
+    return tuple(zip(*M))
+
+
 def _matmul(A, B) -> tuple:
-    return tuple(tuple(A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)) for i in range(3))
+    return tuple(_rows(_transpose(B), row) for row in A)
 
 
 def _substep(x: tuple, c_cmd, omega_cmd, V: _Vehicle, dt: float) -> tuple:
@@ -160,13 +169,13 @@ def _substep(x: tuple, c_cmd, omega_cmd, V: _Vehicle, dt: float) -> tuple:
     # 2. rotor thrusts from the current rotor speeds (randomised thrust coefficient)
     f_T, tau_x, tau_y, tau_z = _rows(V.A, tuple(V.kf_s * w[r] * w[r] for r in range(4)))
     # 3. body-frame drag (randomised per axis): v_B = R^T v
-    v_B = tuple(R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3))
+    v_B = _rows(_transpose(R), v)
     f_body = tuple(-V.kd[i] * v_B[i] * torch.abs(v_B[i]) for i in range(3))
     f_body = (f_body[0], f_body[1], f_body[2] + f_T)
     # rotor reaction torque from the rotor acceleration
     tau_rotor_z = P.rotor_inertia * _dot(V.directions, tuple((w_cmd[r] - w[r]) / V.tau for r in range(4)))
     # 4. rigid body
-    acc = tuple(_dot(R[i], f_body) / V.mass for i in range(3))
+    acc = tuple(a / V.mass for a in _rows(R, f_body))
     acc = (acc[0], acc[1], acc[2] - P.gravity)
     if V.external is not None:
         acc = tuple(acc[i] + V.external[i] for i in range(3))
@@ -187,13 +196,12 @@ def full_substep(state: QuadState, command: Tensor, thrust_scale: Tensor, drag_s
                  P: QuadrotorParams, dt: float, external: Tensor | None = None) -> QuadState:
     """Advance the full model by one integration step ``dt`` under ``command = [c, wx, wy, wz]``;
     ``external`` ``[N, 3]``: an extra world-frame acceleration (wind), ``None`` for none."""
-    c = command.unbind(-1)
+    c = _axes(command)
     return _pack(_substep(_unpack(state), c[0], c[1:], _vehicle(P, thrust_scale, drag_scale, dt, external), dt))
 
 
 def _reorthonormalize(R) -> tuple:
-    RtR = tuple(tuple(R[0][i] * R[0][j] + R[1][i] * R[1][j] + R[2][i] * R[2][j] for j in range(3)) for i in range(3))
-    RRtR = _matmul(R, RtR)
+    RRtR = _matmul(R, _matmul(_transpose(R), R))
     return tuple(tuple(1.5 * R[i][j] - 0.5 * RRtR[i][j] for j in range(3)) for i in range(3))
 
 
@@ -204,7 +212,7 @@ def reorthonormalize(R: Tensor) -> Tensor:
     ``R R^T - I`` grows systematically (about 4e-4 after 10 s at 1 kHz). This step removes the
     drift quadratically and is the identity (value and tangent-space derivative) on SO(3).
     """
-    return torch.stack([torch.stack(r, -1) for r in _reorthonormalize(tuple(r.unbind(-1) for r in R.unbind(-2)))], -2)
+    return torch.stack([torch.stack(r, -1) for r in _reorthonormalize(_matrix(R))], -2)
 
 
 # A control interval is a few dozen integration steps. Compiled, they run as blocks of ``_BLOCK``
@@ -252,7 +260,7 @@ def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_sca
                   drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None = None) -> QuadState:
     """``n_substeps`` full-model steps under one constant command (attitude re-orthonormalised at the end)."""
     V = _fresh(_vehicle(P, thrust_scale, drag_scale, dt, external))
-    c = _fresh(command.unbind(-1))
+    c = _fresh(_axes(command))
     x = _fresh(_unpack(state))
     for _ in range(n_substeps // _BLOCK):
         x = _steps_region(x, c[0], c[1:], V, dt, _BLOCK)
@@ -270,7 +278,7 @@ def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: 
     interval (attitude re-orthonormalised) and, with ``keep_split`` (what the surrogate backward
     needs), the state each environment had at its split (else ``None``)."""
     V = _fresh(_vehicle(P, thrust_scale, drag_scale, dt, external))
-    before, after = _fresh(before.unbind(-1)), _fresh(after.unbind(-1))
+    before, after = _fresh(_axes(before)), _fresh(_axes(after))
     x = _fresh(_unpack(state))
     mid = _fresh(x) if keep_split else None
     j = 0
