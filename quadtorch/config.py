@@ -93,6 +93,9 @@ def make_task(cfg: DictConfig, num_envs: int | None = None, grad: str | None = N
     arguments go to the task's constructor (``delay``, ``dtype``, ``device``). The task is pure: the
     seed and ``torch.compile`` belong to whoever runs it (:func:`make_env`,
     :class:`~quadtorch.tasks.runner.Stepper`)."""
+    from quadtorch.dynamics import native
+
+    native.use(native.from_config(cfg.get("native", "auto")))     # process-wide, like torch.backends
     top = {k: cfg.get(k) for k in ("num_envs", "device", "dtype", "grad")}
     return _build_task(as_container(cfg.task), as_container(cfg.quadrotor), as_container(cfg.camera),
                        as_container(cfg.obs), top, num_envs, grad, kwargs)

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from conftest import exp_ref, hover_state, load_group, make_task, random_full_state, random_rotations, skew_ref
+from quadtorch.dynamics import native
 from quadtorch.dynamics import (QuadrotorDynamics, QuadrotorParams, QuadState, SimpleStep, SurrogateStep,
                                 delay_schedule, full_interval, full_substep, simple_step, surrogate_step)
 from quadtorch.errors import ConfigError
@@ -431,11 +432,13 @@ def test_compiled_interval_runs_blocks_as_one_reused_region_with_the_eager_value
     args = (s, before, 11, ts, ds, Ps, 0.001, ext, before, after, split, 11, ts, ds, Ps, 0.001, ext)
     torch._dynamo.reset()
     rec = EagerAndRecordGraphs()
-    out = torch.compile(both, backend=rec, fullgraph=True)(*args)
+    with native.using("off"):            # the torch code (the kernel replaces it where no graph is needed)
+        out = torch.compile(both, backend=rec, fullgraph=True)(*args)
+        ref = both(*args)
     (graph,) = rec.graphs
     calls = [n for n in graph.graph.nodes if n.op == "call_function" and "invoke_subgraph" in str(n.target)]
     assert len(calls) == 4                                   # 2 blocks per interval
     assert len({n.args[0].target for n in calls}) == 2       # one region per interval kind, reused
-    for x, y in zip(out, both(*args)):
+    for x, y in zip(out, ref):
         torch.testing.assert_close(x, y, rtol=0, atol=0)
     torch._dynamo.reset()

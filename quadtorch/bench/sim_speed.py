@@ -38,6 +38,7 @@ import time
 import torch
 
 from quadtorch.config import compose_task, resolve_device
+from quadtorch.dynamics import native
 from quadtorch.tasks.runner import TaskEnv
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.policies import MLPPolicy
@@ -226,9 +227,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help="compile one kernel for all batch sizes (fewer compilations, same code path)")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
+                    help="the full model's gradient-free intervals in the C++ kernel (the config key native)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    native.use(native.from_config({"true": True, "false": False}.get(args.native, args.native)))
     device = resolve_device(args.device)
     dtype = torch.float32 if args.dtype == "float32" else torch.float64
     envs = [int(x) for x in args.envs.split(",") if x]
@@ -258,7 +262,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
-            json.dump([dict(r, machine=machine, compile=args.compile, steps=args.steps) for r in rows], f, indent=2)
+            json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(), steps=args.steps)
+                       for r in rows], f, indent=2)
         os.replace(tmp, args.json)
     return rows
 

@@ -12,8 +12,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from quadtorch.dynamics import native
 from quadtorch.dynamics.params import QuadrotorParams
-from quadtorch.utils.rotations import _rodrigues_coefficients
+from quadtorch.utils.rotations import _SMALL_ANGLE_SQ, _rodrigues_coefficients
 
 
 class QuadState(NamedTuple):
@@ -259,6 +260,8 @@ def _fresh(tree):
 def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_scale: Tensor,
                   drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None = None) -> QuadState:
     """``n_substeps`` full-model steps under one constant command (attitude re-orthonormalised at the end)."""
+    if native.applicable(*state, command, thrust_scale, drag_scale):
+        return _native(state, command, command, None, n_substeps, thrust_scale, drag_scale, P, dt, external, False)[0]
     V = _fresh(_vehicle(P, thrust_scale, drag_scale, dt, external))
     c = _fresh(_axes(command))
     x = _fresh(_unpack(state))
@@ -277,6 +280,8 @@ def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: 
     rest on ``after`` (a command delay drawn per episode). Returns the state at the end of the
     interval (attitude re-orthonormalised) and, with ``keep_split`` (what the surrogate backward
     needs), the state each environment had at its split (else ``None``)."""
+    if native.applicable(*state, before, after, thrust_scale, drag_scale):
+        return _native(state, before, after, split, n_substeps, thrust_scale, drag_scale, P, dt, external, keep_split)
     V = _fresh(_vehicle(P, thrust_scale, drag_scale, dt, external))
     before, after = _fresh(_axes(before)), _fresh(_axes(after))
     x = _fresh(_unpack(state))
@@ -293,3 +298,22 @@ def _tree_where(mask: Tensor, a, b):
     if isinstance(a, tuple):
         return tuple(_tree_where(mask, x, y) for x, y in zip(a, b))
     return torch.where(mask, a, b)
+
+
+def _native(state: QuadState, before: Tensor, after: Tensor, split: Tensor | None, n_substeps: int,
+            thrust_scale: Tensor, drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None,
+            keep_split: bool) -> tuple[QuadState, QuadState | None]:
+    """The interval in the C++ kernel (:mod:`quadtorch.dynamics.native`): no autograd graph."""
+    n, like = state.p.shape[0], state.p
+    C = P if P.controller is None else P.controller
+    columns = ((P.thrust_coefficient * thrust_scale, 1), (P.drag_coefficient * drag_scale, 3), (P.mass, 1),
+               (P.inertia, 3), (P.inertia_inv, 3), (P.motor_time_constant, 1),
+               (0.0 if external is None else external, 3), (C.inertia, 3), (C.rate_gains, 3), (C.mass, 1))
+    vehicle = torch.cat([torch.broadcast_to(torch.as_tensor(x, dtype=like.dtype, device=like.device), (n, w))
+                         for x, w in columns], -1)
+    scalars = (C.thrust_coefficient, C.thrust_min, C.thrust_max, P.motor_speed_min, P.motor_speed_max,
+               P.rotor_inertia, P.gravity, dt, _SMALL_ANGLE_SQ)
+    constants = torch.cat((P.allocation.reshape(16), C.allocation_inv.reshape(16), P.directions,
+                           torch.tensor(scalars, dtype=like.dtype, device=like.device)))
+    out = native.full_interval_op(*state, before, after, split, vehicle, constants, n_substeps, keep_split)
+    return QuadState(*out[:6]), QuadState(*out[6:]) if keep_split else None

@@ -6,6 +6,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from quadtorch.dynamics import native
 from quadtorch.dynamics.delay import DelaySchedule
 from quadtorch.dynamics.full import QuadState, full_interval, full_interval_split
 from quadtorch.dynamics.lagged import LagCoefficients
@@ -42,6 +43,7 @@ class QuadrotorDynamics:
         self.lags = tuple(LagCoefficients.from_params(params, h) for h in schedule.durations)
         self.substeps = sum(schedule.substeps)          # integration steps per control interval
         self.lag_table = LagCoefficients.table(params, schedule.sim_dt, self.substeps)
+        native.prepare()              # the C++ full model is built before any graph that calls it is traced
 
     def step(self, state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
              grad: GradMode | None = None, external: Tensor | None = None, split: Tensor | None = None,

@@ -1,0 +1,213 @@
+"""The full model's control interval as a compiled C++ kernel (CPU, forward only).
+
+Where no gradient has to flow through the full model (the forward pass of the surrogate-gradient
+step, every rollout without gradients) :func:`quadtorch.dynamics.full.full_interval` and
+:func:`~quadtorch.dynamics.full.full_interval_split` run ``full_model.cpp`` instead of their
+torch code: the same equations in the same order, each group of vehicles kept in SIMD registers
+over all integration steps of the interval. Autograd through the full model (``grad=full``),
+CUDA tensors and dtypes other than float32/float64 keep the torch code.
+
+The kernel is built once per machine with the system C++ compiler (``$CXX``, else ``g++``,
+``c++`` or ``clang++``; the one torch.compile uses on a CPU) into
+``$QUADTORCH_CACHE_DIR`` (default ``~/.cache/quadtorch``) and called through the torch custom op
+``quadtorch::full_interval``, which ``torch.compile`` keeps as one opaque call.
+
+``use(mode)`` (the configuration's ``native`` key): ``"auto"`` (default) uses the kernel where it
+builds and falls back to the torch code with a warning where it does not, ``"on"`` raises
+instead, ``"off"`` always runs the torch code.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from quadtorch.errors import ConfigError
+
+MODES = ("auto", "on", "off")
+SOURCE = Path(__file__).with_name("full_model.cpp")
+# -ffp-contract=off: no fused multiply-adds, so that the kernel rounds as torch's element-wise ops do;
+# -fno-math-errno / -fno-trapping-math let the vectoriser use sqrt and blends (no value changes)
+FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fopenmp",
+         "-shared", "-fPIC")
+# per-vehicle parameter rows and constants, in the order of the enums of full_model.cpp
+VEHICLE_WIDTH, CONSTANT_WIDTH = 22, 45
+
+_mode = "auto"
+_lib = None            # the loaded library, False once building failed
+_lock = threading.Lock()
+
+
+def use(mode: str) -> None:
+    """Choose where the full model's forward-only intervals run: ``auto``, ``on`` or ``off``."""
+    global _mode
+    if mode not in MODES:
+        raise ConfigError("native", f"must be one of {MODES}, got {mode!r}")
+    if mode == "on":
+        _library(required=True)
+    _mode = mode
+
+
+def from_config(value) -> str:
+    """The mode of the configuration's ``native`` value: ``auto``, or a boolean (``true``: ``on``)."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if value in MODES:
+        return value
+    raise ConfigError("native", f"must be auto, true or false, got {value!r}")
+
+
+def mode() -> str:
+    return _mode
+
+
+@contextlib.contextmanager
+def using(mode_: str):
+    """``use(mode_)`` inside the block, the previous mode after it."""
+    before = _mode
+    use(mode_)
+    try:
+        yield
+    finally:
+        use(before)
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CXX"), "g++", "c++", "clang++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _cpu_key() -> str:
+    """What the built library depends on besides its source and flags (-march=native: the CPU)."""
+    flags = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = line
+                break
+    return f"{platform.machine()} {flags}"
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("QUADTORCH_CACHE_DIR")
+    return Path(root) if root else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "quadtorch"
+
+
+def _build() -> Path:
+    cxx = _compiler()
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (set CXX, or install g++)")
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), cxx.encode(), _cpu_key().encode()])).hexdigest()
+    out = cache_dir() / f"full_model_{key[:16]}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)    # built aside, then moved in: atomic
+    os.close(fd)
+    try:
+        res = subprocess.run([cxx, *FLAGS, "-o", tmp, str(SOURCE)], capture_output=True, text=True)
+        if res.returncode != 0:
+            raise RuntimeError(f"{cxx} failed to build {SOURCE.name}:\n{res.stderr[-2000:]}")
+        os.replace(tmp, out)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+    return out
+
+
+def _library(required: bool = False):
+    global _lib
+    with _lock:
+        if _lib is None:
+            try:
+                lib = ctypes.CDLL(str(_build()))
+                if (lib.quadtorch_layout(0), lib.quadtorch_layout(1)) != (VEHICLE_WIDTH, CONSTANT_WIDTH):
+                    raise RuntimeError("full_model.cpp and its Python binding disagree on the parameter layout")
+                for name in ("quadtorch_interval_f32", "quadtorch_interval_f64"):
+                    fn = getattr(lib, name)
+                    fn.restype = None
+                    fn.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] + \
+                        [ctypes.c_int64] + [ctypes.c_void_p] * 22
+                _lib = lib
+            except (OSError, RuntimeError) as err:
+                _lib = False
+                _lib_error[0] = str(err)
+                if not required:
+                    warnings.warn(f"quadtorch: the native full model is not available, the torch code runs "
+                                  f"instead (slower): {err}", RuntimeWarning, stacklevel=3)
+        if _lib is False and required:
+            raise RuntimeError(f"native=on, but the native full model is not available: {_lib_error[0]}")
+        return _lib or None
+
+
+_lib_error = [""]
+
+
+def applicable(*tensors: Tensor) -> bool:
+    """Whether the kernel may run on these inputs: enabled, on the CPU, float32/64, and no
+    autograd graph to build through them (the kernel has no backward)."""
+    if _mode == "off":
+        return False
+    t = tensors[0]
+    if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
+        return False
+    if torch.is_grad_enabled() and any(x.requires_grad for x in tensors if isinstance(x, Tensor)):
+        return False
+    if torch.compiler.is_compiling():
+        return bool(_lib)          # built by prepare() before tracing: no compiler call inside a graph
+    return _library(required=_mode == "on") is not None
+
+
+def prepare() -> bool:
+    """Build and load the kernel now (where the mode allows it), so that a compiled graph traced
+    later can call it; whether it is available."""
+    return _mode != "off" and _library(required=_mode == "on") is not None
+
+
+def _pointer(t: Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+@torch.library.custom_op("quadtorch::full_interval", mutates_args=())
+def full_interval_op(p: Tensor, R: Tensor, v: Tensor, omega: Tensor, motor: Tensor, acc: Tensor, before: Tensor,
+                     after: Tensor, split: Tensor | None, vehicle: Tensor, constants: Tensor, n_substeps: int,
+                     keep_split: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor,
+                                                Tensor, Tensor, Tensor, Tensor]:
+    """``n_substeps`` full-model steps of every vehicle; ``before`` until step ``split`` (``None``:
+    all steps), ``after`` from then on. Returns the end state (attitude re-orthonormalised) and the
+    state at the split (empty tensors without ``keep_split``)."""
+    ins = [t.contiguous() for t in (p, R, v, omega, motor, acc, before, after)]
+    split = None if split is None else split.to(torch.int64).contiguous()
+    vehicle, constants = vehicle.contiguous(), constants.contiguous()
+    outs = [torch.empty(t.shape, dtype=t.dtype) for t in ins[:6]]
+    mids = [torch.empty(t.shape, dtype=t.dtype) if keep_split else p.new_empty(0) for t in ins[:6]]
+    fn = _library(required=True).quadtorch_interval_f64 if p.dtype == torch.float64 else \
+        _library(required=True).quadtorch_interval_f32
+    n = p.shape[0]
+    fn(n, int(n_substeps), torch.get_num_threads(), vehicle.data_ptr(), VEHICLE_WIDTH if vehicle.shape[0] > 1 else 0,
+       constants.data_ptr(), _pointer(split), *(t.data_ptr() for t in ins), *(t.data_ptr() for t in outs),
+       *((t.data_ptr() for t in mids) if keep_split else [None] * 6))
+    return (*outs, *mids)
+
+
+@full_interval_op.register_fake
+def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_substeps, keep_split):
+    ins = (p, R, v, omega, motor, acc)
+    outs = [torch.empty_like(t, memory_format=torch.contiguous_format) for t in ins]
+    mids = [torch.empty_like(t, memory_format=torch.contiguous_format) for t in ins] if keep_split \
+        else [p.new_empty(0) for _ in ins]
+    return (*outs, *mids)

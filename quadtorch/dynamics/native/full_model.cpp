@@ -1,0 +1,146 @@
+// The full quadrotor model of quadtorch/dynamics/full.py over one control interval, for many
+// vehicles at once, forward only (no autograd): what the surrogate-gradient step and every
+// rollout without gradients need. Same equations, same order of operations as full.py (the tests
+// compare the two); quadtorch/dynamics/native/__init__.py builds this file with the system C++
+// compiler and calls it through a torch custom op.
+//
+// Layout: L vehicles share one SIMD register (GCC vector extensions), a group of L vehicles
+// keeps its whole state in registers over all integration steps of the interval; groups run in
+// parallel (OpenMP, the thread pool torch itself uses). Inputs and outputs are the QuadState
+// tensors, contiguous.
+#include <cmath>
+#include <cstdint>
+
+namespace {
+
+// Row layout of the per-vehicle parameters (``vehicle`` [B, NV], B = 1 or N), see __init__.py.
+enum { KF = 0, KD = 1, MASS = 4, J = 5, JINV = 8, TAU = 11, EXT = 12, JC = 15, KC = 18, MASSC = 21, NV = 22 };
+// The vehicle-independent constants (``constants`` [NC]).
+enum { A = 0, AINV = 16, DIRS = 32, KF0 = 36, FMIN, FMAX, WMIN, WMAX, JROT, GRAV, DT, SMALL, NC };
+
+template <typename T, int L>
+void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride, const T *cst,
+              const int64_t *split, const T *p, const T *R, const T *v, const T *om, const T *mo, const T *ac,
+              const T *before, const T *after, T *po, T *Ro, T *vo, T *omo, T *moo, T *aco,
+              T *pm, T *Rm, T *vm, T *omm, T *mom, T *acm) {
+  typedef T V __attribute__((vector_size(sizeof(T) * L)));
+  const int64_t groups = (N + L - 1) / L;
+  // threads only where the work outweighs the fork/join (about 2 us per group and interval)
+  #pragma omp parallel for schedule(static) num_threads(nthreads) if (nthreads > 1 && N * n_sub >= 8192)
+  for (int64_t g = 0; g < groups; g++) {
+    const int64_t i0 = g * L;
+    const int nl = N - i0 < L ? int(N - i0) : L;
+    V x[3], r[9], u[3], w[3], m[4], a[3], c0[4], c1[4], q[NV], sp;
+    for (int l = 0; l < L; l++) {
+      const int64_t i = i0 + (l < nl ? l : 0);   // padding lanes repeat a vehicle and are never written back
+      for (int k = 0; k < 3; k++) { x[k][l] = p[3 * i + k]; u[k][l] = v[3 * i + k]; w[k][l] = om[3 * i + k]; a[k][l] = ac[3 * i + k]; }
+      for (int k = 0; k < 9; k++) r[k][l] = R[9 * i + k];
+      for (int k = 0; k < 4; k++) { m[k][l] = mo[4 * i + k]; c0[k][l] = before[4 * i + k]; c1[k][l] = after[4 * i + k]; }
+      for (int k = 0; k < NV; k++) q[k][l] = veh[i * vstride + k];
+      sp[l] = split ? T(split[i]) : T(n_sub);
+    }
+    V decay;   // exp(-dt / tau), rounded once from double as full.py does for a float tau
+    for (int l = 0; l < L; l++) decay[l] = T(std::exp(-double(cst[DT]) / double(q[TAU][l])));
+    const T dt = cst[DT], fmin = cst[FMIN], fmax = cst[FMAX], kf = cst[KF0], wmin = cst[WMIN], wmax = cst[WMAX];
+    for (int s = 0; s < n_sub; s++) {
+      if (pm)   // the state at the split, where the surrogate backward needs it
+        for (int l = 0; l < nl; l++)
+          if (sp[l] == T(s)) {
+            const int64_t i = i0 + l;
+            for (int k = 0; k < 3; k++) { pm[3 * i + k] = x[k][l]; vm[3 * i + k] = u[k][l]; omm[3 * i + k] = w[k][l]; acm[3 * i + k] = a[k][l]; }
+            for (int k = 0; k < 9; k++) Rm[9 * i + k] = r[k][l];
+            for (int k = 0; k < 4; k++) mom[4 * i + k] = m[k][l];
+          }
+      const auto now = (V{} + T(s)) < sp;
+      V c[4];
+      for (int k = 0; k < 4; k++) c[k] = now ? c0[k] : c1[k];
+      // 1. body-rate controller and mixer (the controller's own model of the vehicle)
+      const V jw[3] = {q[JC] * w[0], q[JC + 1] * w[1], q[JC + 2] * w[2]};
+      const V wr[4] = {c[0] * q[MASSC],
+                       q[JC] * q[KC] * (c[1] - w[0]) + (w[1] * jw[2] - w[2] * jw[1]),
+                       q[JC + 1] * q[KC + 1] * (c[2] - w[1]) + (w[2] * jw[0] - w[0] * jw[2]),
+                       q[JC + 2] * q[KC + 2] * (c[3] - w[2]) + (w[0] * jw[1] - w[1] * jw[0])};
+      V wc[4], ft[4];
+      for (int k = 0; k < 4; k++) {
+        const T *row = cst + AINV + 4 * k;
+        V f = row[0] * wr[0] + row[1] * wr[1] + row[2] * wr[2] + row[3] * wr[3];
+        f = (f < fmin ? fmin : (f > fmax ? fmax : f)) / kf;
+        V root;
+        for (int l = 0; l < L; l++) root[l] = std::sqrt(f[l]);
+        wc[k] = root < wmin ? wmin : (root > wmax ? wmax : root);
+        ft[k] = q[KF] * m[k] * m[k];                     // 2. rotor thrusts from the current speeds
+      }
+      V wrench[4];
+      for (int k = 0; k < 4; k++) {
+        const T *row = cst + A + 4 * k;
+        wrench[k] = row[0] * ft[0] + row[1] * ft[1] + row[2] * ft[2] + row[3] * ft[3];
+      }
+      // 3. body-frame drag, v_B = R^T v
+      V fb[3];
+      for (int k = 0; k < 3; k++) {
+        const V vb = r[k] * u[0] + r[3 + k] * u[1] + r[6 + k] * u[2];
+        fb[k] = -q[KD + k] * vb * (vb < 0 ? -vb : vb);
+      }
+      fb[2] = fb[2] + wrench[0];
+      V tz = cst[DIRS] * ((wc[0] - m[0]) / q[TAU]);        // rotor reaction torque
+      for (int k = 1; k < 4; k++) tz = tz + cst[DIRS + k] * ((wc[k] - m[k]) / q[TAU]);
+      tz = cst[JROT] * tz;
+      // 4. rigid body: explicit Euler, exact exponential map for the attitude
+      for (int k = 0; k < 3; k++) a[k] = (r[3 * k] * fb[0] + r[3 * k + 1] * fb[1] + r[3 * k + 2] * fb[2]) / q[MASS];
+      a[2] = a[2] - cst[GRAV];
+      for (int k = 0; k < 3; k++) a[k] = a[k] + q[EXT + k];
+      const V jv[3] = {q[J] * w[0], q[J + 1] * w[1], q[J + 2] * w[2]};
+      const V tq[3] = {wrench[1] - (w[1] * jv[2] - w[2] * jv[1]), wrench[2] - (w[2] * jv[0] - w[0] * jv[2]),
+                       wrench[3] - (w[0] * jv[1] - w[1] * jv[0]) + tz};
+      const V X = dt * w[0], Y = dt * w[1], Z = dt * w[2], th = X * X + Y * Y + Z * Z;
+      V sa = 1 - th / 6, cb = T(0.5) - th / 24;            // Rodrigues' coefficients, Taylor near zero
+      for (int l = 0; l < L; l++)
+        if (!(th[l] < cst[SMALL])) { const T t = std::sqrt(th[l]); sa[l] = std::sin(t) / t; cb[l] = (1 - std::cos(t)) / th[l]; }
+      const V E[9] = {1 - cb * (Y * Y + Z * Z), cb * (X * Y) - sa * Z, cb * (X * Z) + sa * Y,
+                      cb * (X * Y) + sa * Z, 1 - cb * (X * X + Z * Z), cb * (Y * Z) - sa * X,
+                      cb * (X * Z) - sa * Y, cb * (Y * Z) + sa * X, 1 - cb * (X * X + Y * Y)};
+      V rn[9];
+      for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) rn[3 * i + j] = E[j] * r[3 * i] + E[3 + j] * r[3 * i + 1] + E[6 + j] * r[3 * i + 2];
+      for (int k = 0; k < 9; k++) r[k] = rn[k];
+      for (int k = 0; k < 3; k++) {
+        x[k] = x[k] + dt * u[k];
+        u[k] = u[k] + dt * a[k];
+        w[k] = w[k] + dt * (q[JINV + k] * tq[k]);
+      }
+      for (int k = 0; k < 4; k++) {                        // 5. exact first-order rotor step
+        const V mk = wc[k] + (m[k] - wc[k]) * decay;
+        m[k] = mk < wmin ? wmin : (mk > wmax ? wmax : mk);
+      }
+    }
+    // one Newton step of the polar decomposition at the end of the interval: 1.5 R - 0.5 R (R^T R)
+    V rtr[9];
+    for (int i = 0; i < 3; i++)
+      for (int j = 0; j < 3; j++) rtr[3 * i + j] = r[j] * r[i] + r[3 + j] * r[3 + i] + r[6 + j] * r[6 + i];
+    for (int i = 0; i < 3; i++)
+      for (int j = 0; j < 3; j++) {
+        const V o = T(1.5) * r[3 * i + j] - T(0.5) * (rtr[j] * r[3 * i] + rtr[3 + j] * r[3 * i + 1] + rtr[6 + j] * r[3 * i + 2]);
+        for (int l = 0; l < nl; l++) Ro[9 * (i0 + l) + 3 * i + j] = o[l];
+      }
+    for (int l = 0; l < nl; l++) {
+      const int64_t i = i0 + l;
+      for (int k = 0; k < 3; k++) { po[3 * i + k] = x[k][l]; vo[3 * i + k] = u[k][l]; omo[3 * i + k] = w[k][l]; aco[3 * i + k] = a[k][l]; }
+      for (int k = 0; k < 4; k++) moo[4 * i + k] = m[k][l];
+    }
+  }
+}
+
+}  // namespace
+
+#define QT_ARGS(T) int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride, const T *cst, \
+    const int64_t *split, const T *p, const T *R, const T *v, const T *om, const T *mo, const T *ac, \
+    const T *before, const T *after, T *po, T *Ro, T *vo, T *omo, T *moo, T *aco, \
+    T *pm, T *Rm, T *vm, T *omm, T *mom, T *acm
+#define QT_PASS N, n_sub, nthreads, veh, vstride, cst, split, p, R, v, om, mo, ac, before, after, \
+    po, Ro, vo, omo, moo, aco, pm, Rm, vm, omm, mom, acm
+
+extern "C" {
+int quadtorch_layout(int which) { return which == 0 ? int(NV) : int(NC); }
+void quadtorch_interval_f64(QT_ARGS(double)) { interval<double, 4>(QT_PASS); }
+void quadtorch_interval_f32(QT_ARGS(float)) { interval<float, 8>(QT_PASS); }
+}

@@ -1,0 +1,153 @@
+"""The C++ full model (quadtorch/dynamics/native) against the torch code it replaces where no
+gradient flows through the full model: same values to float rounding, the split state, randomised
+vehicles, wind, a broken vehicle that stays its own, the custom op inside torch.compile, and the
+fallback when no compiler builds it."""
+import warnings
+
+import pytest
+import torch
+
+from quadtorch.dynamics import QuadrotorParams, QuadState, native
+from quadtorch.dynamics.full import full_interval, full_interval_split
+from quadtorch.errors import ConfigError
+
+pytestmark = pytest.mark.skipif(not native.prepare(), reason="no C++ compiler builds the native full model here")
+
+
+def _case(dtype, n=37, seed=0):
+    """States, commands and randomised vehicles of ``n`` environments (not a multiple of the lanes);
+    body rates of up to tens of rad/s, so both branches of the exponential map run."""
+    from quadtorch.config import group_config, as_container
+
+    P = QuadrotorParams.from_config(as_container(group_config("quadrotor", "example")), dtype=dtype)
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.rand(*s, generator=g, dtype=dtype)
+    rn = lambda *s: torch.randn(*s, generator=g, dtype=dtype)
+    Ps = P.scaled(0.8 + 0.4 * r(n, 1), 0.8 + 0.4 * r(n, 3), 0.8 + 0.4 * r(n, 1), 0.8 + 0.4 * r(n, 3))
+    R = torch.linalg.qr(rn(n, 3, 3))[0]
+    omega = 3.0 * rn(n, 3)
+    omega[:3] = torch.tensor([[40.0, -25.0, 10.0], [0.0, 0.0, 1e-4], [0.0, 0.0, 0.0]], dtype=dtype)
+    s = QuadState(rn(n, 3), R, rn(n, 3), omega, P.hover_motor_speed * (0.7 + 0.6 * r(n, 4)), rn(n, 3))
+    before = torch.tensor([9.81, 0.1, -0.2, 0.3], dtype=dtype) + rn(n, 4)
+    after = torch.tensor([12.0, -1.0, 2.0, 0.5], dtype=dtype) + rn(n, 4)
+    split = torch.randint(0, 20, (n,), generator=g)
+    return P, Ps, s, before, after, split, 1 + 0.05 * rn(n, 1), 0.9 + 0.2 * r(n, 3), 0.3 * rn(n, 3)
+
+
+def _close(got, want, dtype):
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=2e-5, atol=2e-5)
+    for name, x, y in zip(QuadState._fields, got, want):
+        torch.testing.assert_close(x, y, **tol, msg=lambda m: f"{name}: {m}")
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("randomised", [False, True])
+def test_native_interval_equals_the_torch_code(dtype, randomised):
+    P, Ps, s, before, after, split, ts, ds, ext = _case(dtype)
+    vehicle, wind = (Ps, ext) if randomised else (P, None)
+    runs = {}
+    for mode in ("off", "on"):
+        with native.using(mode):
+            runs[mode] = (full_interval_split(s, before, after, split, 20, ts, ds, vehicle, 0.001, wind),
+                          full_interval(s, before, 20, ts, ds, vehicle, 0.001, wind),
+                          full_interval_split(s, before, after, split, 20, ts, ds, vehicle, 0.001, wind,
+                                              keep_split=False))
+    (end, mid), whole, (alone, none) = runs["on"]
+    (end_t, mid_t), whole_t, _ = runs["off"]
+    _close(end, end_t, dtype)
+    _close(mid, mid_t, dtype)                # the state at each environment's own split
+    _close(whole, whole_t, dtype)
+    _close(alone, end_t, dtype)
+    assert none is None
+    assert not torch.equal(end.R, whole.R)   # the split did change the command
+
+
+def test_native_runs_only_where_no_graph_is_needed():
+    """With inputs that require grad and grad enabled, the torch code runs (its graph reaches the
+    inputs); without grad, the kernel (no graph)."""
+    P, _, s, before, *_ = _case(torch.float64, n=4)
+    leaf = s.v.clone().requires_grad_(True)
+    state = s._replace(v=leaf)
+    ones = torch.ones(4, 1, dtype=torch.float64)
+    with native.using("on"):
+        out = full_interval(state, before, 20, ones, ones, P, 0.001)
+        assert out.p.grad_fn is not None
+        (g,) = torch.autograd.grad(out.p.sum(), leaf)
+        assert torch.all(g > 0)              # dp/dv = sum of the steps' dt (about 0.02) per axis
+        with torch.no_grad():
+            out2 = full_interval(state, before, 20, ones, ones, P, 0.001)
+    assert out2.p.grad_fn is None
+    _close(out2, out.detach(), torch.float64)
+
+
+def test_a_broken_vehicle_stays_its_own():
+    """A NaN state in one environment gives NaN there and the same values as alone elsewhere (the
+    lanes of one SIMD group are independent)."""
+    P, _, s, before, after, split, ts, ds, _ = _case(torch.float32, n=16)
+    bad = s._replace(v=s.v.clone())
+    bad.v[5, 1] = float("nan")
+    with native.using("on"):
+        end, _ = full_interval_split(bad, before, after, split, 20, ts, ds, P, 0.001)
+        ref, _ = full_interval_split(s, before, after, split, 20, ts, ds, P, 0.001)
+    assert torch.isnan(end.v[5]).any()
+    keep = torch.arange(16) != 5
+    for x, y in zip(end, ref):
+        torch.testing.assert_close(x[keep], y[keep], rtol=0, atol=0)
+
+
+def test_compiled_graph_calls_the_kernel_as_one_op():
+    """torch.compile keeps the kernel as one call of the custom op (nothing of the model traced),
+    and the compiled function gives the eager values."""
+    from torch._dynamo.testing import EagerAndRecordGraphs
+
+    P, Ps, s, before, after, split, ts, ds, ext = _case(torch.float32)
+    f = lambda *a: full_interval_split(*a, 20, ts, ds, Ps, 0.001, ext)
+    torch._dynamo.reset()
+    rec = EagerAndRecordGraphs()
+    with native.using("on"), torch.no_grad():
+        got = torch.compile(f, backend=rec, fullgraph=True)(s, before, after, split)
+        want = f(s, before, after, split)
+    (graph,) = rec.graphs
+    ops = [n for n in graph.graph.nodes if n.op == "call_function" and "quadtorch.full_interval" in str(n.target)]
+    assert len(ops) == 1
+    assert not [n for n in graph.graph.nodes if n.op == "call_function" and "sqrt" in str(n.target)]
+    for x, y in zip((*got[0], *got[1]), (*want[0], *want[1])):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+    torch._dynamo.reset()
+
+
+def test_the_kernel_builds_into_an_empty_cache(monkeypatch, tmp_path):
+    """A fresh machine: the source builds with the system compiler, atomically, into the cache
+    directory, once (a second build finds it), and the library's layout matches the binding's."""
+    import ctypes
+
+    monkeypatch.setenv("QUADTORCH_CACHE_DIR", str(tmp_path))
+    path = native._build()
+    assert path.parent == tmp_path and [p.name for p in tmp_path.iterdir()] == [path.name]
+    assert native._build() == path and path.stat().st_mtime_ns == native._build().stat().st_mtime_ns
+    lib = ctypes.CDLL(str(path))
+    assert (lib.quadtorch_layout(0), lib.quadtorch_layout(1)) == (native.VEHICLE_WIDTH, native.CONSTANT_WIDTH)
+
+
+def test_modes_are_checked_and_a_missing_compiler_falls_back(monkeypatch, tmp_path):
+    with pytest.raises(ConfigError, match="native"):
+        native.use("sometimes")
+    with pytest.raises(ConfigError, match="native"):
+        native.from_config("yes")
+    assert native.from_config(True) == "on" and native.from_config(False) == "off"
+    monkeypatch.setattr(native, "_lib", None)                 # as in a fresh process
+    monkeypatch.setenv("QUADTORCH_CACHE_DIR", str(tmp_path))  # nothing built there
+    monkeypatch.setenv("CXX", "false")                       # a "compiler" that fails
+    monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
+    P, _, s, before, *_ = _case(torch.float64, n=3)
+    ones = torch.ones(3, 1, dtype=torch.float64)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with native.using("auto"):
+            out = full_interval(s, before, 20, ones, ones, P, 0.001)
+    assert any("native full model is not available" in str(w.message) for w in caught)
+    with native.using("off"):
+        _close(out, full_interval(s, before, 20, ones, ones, P, 0.001), torch.float64)
+    with pytest.raises(RuntimeError, match="native=on"):
+        native.use("on")
+    assert native.mode() == "auto"
