@@ -289,6 +289,7 @@ def resume_changes(stored: dict, cfg: DictConfig) -> list[str]:
     """The keys whose value differs between a checkpoint's configuration and ``cfg`` and that would
     alter the result (everything but :data:`RESUME_MUTABLE`), as ``key: stored -> given``."""
     old, new = _flatten(stored), _flatten(OmegaConf.to_container(cfg, resolve=True))
+    old.setdefault("native", False)     # stored before the C++ full model: those runs ran the torch code
     follows = _flatten(OmegaConf.to_container(cfg, resolve=False))
     # a decay length that follows `iterations` follows it when a run is extended
     extra = tuple(k for k, v in follows.items() if v == "${iterations}")

@@ -126,7 +126,8 @@ def test_the_kernel_builds_into_an_empty_cache(monkeypatch, tmp_path):
     assert path.parent == tmp_path and [p.name for p in tmp_path.iterdir()] == [path.name]
     assert native._build() == path and path.stat().st_mtime_ns == native._build().stat().st_mtime_ns
     lib = ctypes.CDLL(str(path))
-    assert (lib.quadtorch_layout(0), lib.quadtorch_layout(1)) == (native.VEHICLE_WIDTH, native.CONSTANT_WIDTH)
+    assert [lib.quadtorch_layout(i) for i in range(3)] == [native.VEHICLE_WIDTH, native.CONSTANT_WIDTH,
+                                                           native.STATE_WIDTH]
 
 
 def test_modes_are_checked_and_a_missing_compiler_falls_back(monkeypatch, tmp_path):

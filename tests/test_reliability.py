@@ -57,13 +57,26 @@ def short_run(tmp_path_factory):
 @pytest.mark.parametrize("override,changed", [
     ("seed=7", "seed"), ("num_envs=5", "num_envs"), ("algo.grad=full", "algo.grad"),
     ("policy.activation=tanh", "policy.activation"), ("quadrotor=heavy", "quadrotor.mass"),
-    ("obs=features", "obs.type"),
+    ("obs=features", "obs.type"), ("native=false", "native"),
 ])
 def test_resume_refuses_a_changed_configuration(tmp_path, short_run, override, changed):
     with pytest.raises(ConfigError) as e:
         Run(_cfg("num_envs=4", "iterations=3", "eval.every=2", "seed=1", f"resume={short_run / 'checkpoint.pt'}",
                  override), tmp_path).train()
     assert str(e.value).startswith("resume:") and changed in str(e.value), str(e.value)
+
+
+def test_a_checkpoint_from_before_the_native_kernel_resumes_on_the_torch_code_only():
+    """Runs stored before the `native` key ran the torch full model: resuming one with the C++
+    kernel would change its numbers, so only native=false counts as unchanged."""
+    from omegaconf import OmegaConf
+
+    from quadtorch.training import resume_changes
+
+    stored = OmegaConf.to_container(load_config([]), resolve=True)
+    del stored["native"]
+    assert [c for c in resume_changes(stored, load_config([])) if c.startswith("native:")]
+    assert resume_changes(stored, load_config(["native=false"])) == []
 
 
 def test_resume_may_extend_a_run(tmp_path, short_run):

@@ -315,5 +315,11 @@ def _native(state: QuadState, before: Tensor, after: Tensor, split: Tensor | Non
                P.rotor_inertia, P.gravity, dt, _SMALL_ANGLE_SQ)
     constants = torch.cat((P.allocation.reshape(16), C.allocation_inv.reshape(16), P.directions,
                            torch.tensor(scalars, dtype=like.dtype, device=like.device)))
-    out = native.full_interval_op(*state, before, after, split, vehicle, constants, n_substeps, keep_split)
-    return QuadState(*out[:6]), QuadState(*out[6:]) if keep_split else None
+    end, mid = native.full_interval_op(*state, before, after, split, vehicle, constants, n_substeps, keep_split)
+    return _state_rows(end), _state_rows(mid) if keep_split else None
+
+
+def _state_rows(x: Tensor) -> QuadState:
+    """The ``QuadState`` of the kernel's rows ``[N, 25]`` (views)."""
+    p, R, v, omega, motor, acc = x.split((3, 9, 3, 3, 4, 3), -1)
+    return QuadState(p, R.unflatten(-1, (3, 3)), v, omega, motor, acc)

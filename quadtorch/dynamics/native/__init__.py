@@ -42,7 +42,7 @@ SOURCE = Path(__file__).with_name("full_model.cpp")
 FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fopenmp",
          "-shared", "-fPIC")
 # per-vehicle parameter rows and constants, in the order of the enums of full_model.cpp
-VEHICLE_WIDTH, CONSTANT_WIDTH = 22, 45
+VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH = 22, 45, 25
 
 _mode = "auto"
 _lib = None            # the loaded library, False once building failed
@@ -135,13 +135,13 @@ def _library(required: bool = False):
         if _lib is None:
             try:
                 lib = ctypes.CDLL(str(_build()))
-                if (lib.quadtorch_layout(0), lib.quadtorch_layout(1)) != (VEHICLE_WIDTH, CONSTANT_WIDTH):
+                if tuple(lib.quadtorch_layout(i) for i in range(3)) != (VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH):
                     raise RuntimeError("full_model.cpp and its Python binding disagree on the parameter layout")
                 for name in ("quadtorch_interval_f32", "quadtorch_interval_f64"):
                     fn = getattr(lib, name)
                     fn.restype = None
-                    fn.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] + \
-                        [ctypes.c_int64] + [ctypes.c_void_p] * 22
+                    fn.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_int64] + \
+                        [ctypes.c_void_p] * 12
                 _lib = lib
             except (OSError, RuntimeError) as err:
                 _lib = False
@@ -178,36 +178,43 @@ def prepare() -> bool:
     return _mode != "off" and _library(required=_mode == "on") is not None
 
 
-def _pointer(t: Tensor | None) -> int | None:
-    return None if t is None else t.data_ptr()
+# The op, registered with torch.library's low-level API (a plain CPU kernel and a fake for
+# tracing): its call costs a fraction of what a ``torch.library.custom_op`` wrapper adds, which at
+# a few vehicles is most of an interval. Without autograd formula: called only where no graph is built.
+_LIBRARY = torch.library.Library("quadtorch", "DEF")
+_LIBRARY.define("full_interval(Tensor p, Tensor R, Tensor v, Tensor omega, Tensor motor, Tensor acc, Tensor before, "
+                "Tensor after, Tensor? split, Tensor vehicle, Tensor constants, int n_substeps, bool keep_split) "
+                "-> (Tensor, Tensor)")
 
 
-@torch.library.custom_op("quadtorch::full_interval", mutates_args=())
-def full_interval_op(p: Tensor, R: Tensor, v: Tensor, omega: Tensor, motor: Tensor, acc: Tensor, before: Tensor,
-                     after: Tensor, split: Tensor | None, vehicle: Tensor, constants: Tensor, n_substeps: int,
-                     keep_split: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor,
-                                                Tensor, Tensor, Tensor, Tensor]:
+def _kernel(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_substeps, keep_split):
     """``n_substeps`` full-model steps of every vehicle; ``before`` until step ``split`` (``None``:
     all steps), ``after`` from then on. Returns the end state (attitude re-orthonormalised) and the
-    state at the split (empty tensors without ``keep_split``)."""
-    ins = [t.contiguous() for t in (p, R, v, omega, motor, acc, before, after)]
-    split = None if split is None else split.to(torch.int64).contiguous()
-    vehicle, constants = vehicle.contiguous(), constants.contiguous()
-    outs = [torch.empty(t.shape, dtype=t.dtype) for t in ins[:6]]
-    mids = [torch.empty(t.shape, dtype=t.dtype) if keep_split else p.new_empty(0) for t in ins[:6]]
-    fn = _library(required=True).quadtorch_interval_f64 if p.dtype == torch.float64 else \
-        _library(required=True).quadtorch_interval_f32
+    state at the split (empty without ``keep_split``), each ``[N, STATE_WIDTH]`` rows of
+    ``p, R, v, omega, motor, acc``."""
     n = p.shape[0]
-    fn(n, int(n_substeps), torch.get_num_threads(), vehicle.data_ptr(), VEHICLE_WIDTH if vehicle.shape[0] > 1 else 0,
-       constants.data_ptr(), _pointer(split), *(t.data_ptr() for t in ins), *(t.data_ptr() for t in outs),
-       *((t.data_ptr() for t in mids) if keep_split else [None] * 6))
-    return (*outs, *mids)
+    out = p.new_empty((n, STATE_WIDTH))
+    mid = p.new_empty((n, STATE_WIDTH) if keep_split else (0,))
+    # held in locals: a pointer into a temporary copy would outlive the copy
+    inputs = [t.contiguous() for t in (vehicle, constants, p, R, v, omega, motor, acc, before, after)]
+    split = None if split is None else split.to(torch.int64).contiguous()
+    lib = _lib or _library(required=True)
+    fn = lib.quadtorch_interval_f64 if p.dtype == torch.float64 else lib.quadtorch_interval_f32
+    ptr = [t.data_ptr() for t in inputs]
+    fn(n, n_substeps, torch.get_num_threads(), ptr[0], VEHICLE_WIDTH if vehicle.shape[0] > 1 else 0, ptr[1],
+       None if split is None else split.data_ptr(), *ptr[2:], out.data_ptr(), mid.data_ptr() if keep_split else None)
+    return out, mid
 
 
-@full_interval_op.register_fake
+_LIBRARY.impl("full_interval", _kernel, "CPU")
+
+
+@torch.library.register_fake("quadtorch::full_interval")
 def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_substeps, keep_split):
-    ins = (p, R, v, omega, motor, acc)
-    outs = [torch.empty_like(t, memory_format=torch.contiguous_format) for t in ins]
-    mids = [torch.empty_like(t, memory_format=torch.contiguous_format) for t in ins] if keep_split \
-        else [p.new_empty(0) for _ in ins]
-    return (*outs, *mids)
+    n = p.shape[0]
+    return p.new_empty((n, STATE_WIDTH)), p.new_empty((n, STATE_WIDTH) if keep_split else (0,))
+
+
+def full_interval_op(*args):
+    """``torch.ops.quadtorch.full_interval``: see :func:`_kernel` (the C++ library loaded first)."""
+    return torch.ops.quadtorch.full_interval(*args)

@@ -6,8 +6,8 @@
 //
 // Layout: L vehicles share one SIMD register (GCC vector extensions), a group of L vehicles
 // keeps its whole state in registers over all integration steps of the interval; groups run in
-// parallel (OpenMP, the thread pool torch itself uses). Inputs and outputs are the QuadState
-// tensors, contiguous.
+// parallel (OpenMP, the thread pool torch itself uses). Inputs are the QuadState tensors,
+// contiguous; the output is one row of NS values per vehicle (and one for the split state).
 #include <cmath>
 #include <cstdint>
 
@@ -15,14 +15,15 @@ namespace {
 
 // Row layout of the per-vehicle parameters (``vehicle`` [B, NV], B = 1 or N), see __init__.py.
 enum { KF = 0, KD = 1, MASS = 4, J = 5, JINV = 8, TAU = 11, EXT = 12, JC = 15, KC = 18, MASSC = 21, NV = 22 };
+// One output row per vehicle: p, R (row-major), v, omega, motor, acc.
+enum { OP = 0, OR = 3, OV = 12, OW = 15, OM = 18, OA = 22, NS = 25 };
 // The vehicle-independent constants (``constants`` [NC]).
 enum { A = 0, AINV = 16, DIRS = 32, KF0 = 36, FMIN, FMAX, WMIN, WMAX, JROT, GRAV, DT, SMALL, NC };
 
 template <typename T, int L>
 void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride, const T *cst,
               const int64_t *split, const T *p, const T *R, const T *v, const T *om, const T *mo, const T *ac,
-              const T *before, const T *after, T *po, T *Ro, T *vo, T *omo, T *moo, T *aco,
-              T *pm, T *Rm, T *vm, T *omm, T *mom, T *acm) {
+              const T *before, const T *after, T *out, T *mid) {
   typedef T V __attribute__((vector_size(sizeof(T) * L)));
   const int64_t groups = (N + L - 1) / L;
   // threads only where the work outweighs the fork/join (about 2 us per group and interval)
@@ -43,13 +44,13 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
     for (int l = 0; l < L; l++) decay[l] = T(std::exp(-double(cst[DT]) / double(q[TAU][l])));
     const T dt = cst[DT], fmin = cst[FMIN], fmax = cst[FMAX], kf = cst[KF0], wmin = cst[WMIN], wmax = cst[WMAX];
     for (int s = 0; s < n_sub; s++) {
-      if (pm)   // the state at the split, where the surrogate backward needs it
+      if (mid)   // the state at the split, where the surrogate backward needs it
         for (int l = 0; l < nl; l++)
           if (sp[l] == T(s)) {
-            const int64_t i = i0 + l;
-            for (int k = 0; k < 3; k++) { pm[3 * i + k] = x[k][l]; vm[3 * i + k] = u[k][l]; omm[3 * i + k] = w[k][l]; acm[3 * i + k] = a[k][l]; }
-            for (int k = 0; k < 9; k++) Rm[9 * i + k] = r[k][l];
-            for (int k = 0; k < 4; k++) mom[4 * i + k] = m[k][l];
+            T *o = mid + NS * (i0 + l);
+            for (int k = 0; k < 3; k++) { o[OP + k] = x[k][l]; o[OV + k] = u[k][l]; o[OW + k] = w[k][l]; o[OA + k] = a[k][l]; }
+            for (int k = 0; k < 9; k++) o[OR + k] = r[k][l];
+            for (int k = 0; k < 4; k++) o[OM + k] = m[k][l];
           }
       const auto now = (V{} + T(s)) < sp;
       V c[4];
@@ -120,12 +121,12 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
     for (int i = 0; i < 3; i++)
       for (int j = 0; j < 3; j++) {
         const V o = T(1.5) * r[3 * i + j] - T(0.5) * (rtr[j] * r[3 * i] + rtr[3 + j] * r[3 * i + 1] + rtr[6 + j] * r[3 * i + 2]);
-        for (int l = 0; l < nl; l++) Ro[9 * (i0 + l) + 3 * i + j] = o[l];
+        for (int l = 0; l < nl; l++) out[NS * (i0 + l) + OR + 3 * i + j] = o[l];
       }
     for (int l = 0; l < nl; l++) {
-      const int64_t i = i0 + l;
-      for (int k = 0; k < 3; k++) { po[3 * i + k] = x[k][l]; vo[3 * i + k] = u[k][l]; omo[3 * i + k] = w[k][l]; aco[3 * i + k] = a[k][l]; }
-      for (int k = 0; k < 4; k++) moo[4 * i + k] = m[k][l];
+      T *o = out + NS * (i0 + l);
+      for (int k = 0; k < 3; k++) { o[OP + k] = x[k][l]; o[OV + k] = u[k][l]; o[OW + k] = w[k][l]; o[OA + k] = a[k][l]; }
+      for (int k = 0; k < 4; k++) o[OM + k] = m[k][l];
     }
   }
 }
@@ -134,13 +135,11 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
 
 #define QT_ARGS(T) int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride, const T *cst, \
     const int64_t *split, const T *p, const T *R, const T *v, const T *om, const T *mo, const T *ac, \
-    const T *before, const T *after, T *po, T *Ro, T *vo, T *omo, T *moo, T *aco, \
-    T *pm, T *Rm, T *vm, T *omm, T *mom, T *acm
-#define QT_PASS N, n_sub, nthreads, veh, vstride, cst, split, p, R, v, om, mo, ac, before, after, \
-    po, Ro, vo, omo, moo, aco, pm, Rm, vm, omm, mom, acm
+    const T *before, const T *after, T *out, T *mid
+#define QT_PASS N, n_sub, nthreads, veh, vstride, cst, split, p, R, v, om, mo, ac, before, after, out, mid
 
 extern "C" {
-int quadtorch_layout(int which) { return which == 0 ? int(NV) : int(NC); }
+int quadtorch_layout(int which) { return which == 0 ? int(NV) : which == 1 ? int(NC) : int(NS); }
 void quadtorch_interval_f64(QT_ARGS(double)) { interval<double, 4>(QT_PASS); }
 void quadtorch_interval_f32(QT_ARGS(float)) { interval<float, 8>(QT_PASS); }
 }
