@@ -137,6 +137,7 @@ def test_modes_are_checked_and_a_missing_compiler_falls_back(monkeypatch, tmp_pa
         native.from_config("yes")
     assert native.from_config(True) == "on" and native.from_config(False) == "off"
     monkeypatch.setattr(native, "_lib", None)                 # as in a fresh process
+    monkeypatch.setattr(native, "_ready", False)
     monkeypatch.setenv("QUADTORCH_CACHE_DIR", str(tmp_path))  # nothing built there
     monkeypatch.setenv("CXX", "false")                       # a "compiler" that fails
     monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")

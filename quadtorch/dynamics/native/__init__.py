@@ -46,6 +46,8 @@ VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH = 22, 45, 25
 
 _mode = "auto"
 _lib = None            # the loaded library, False once building failed
+_ready = False         # _lib loaded (a plain flag: what a traced graph may read)
+_error = ""            # why building failed
 _lock = threading.Lock()
 
 
@@ -130,7 +132,7 @@ def _build() -> Path:
 
 
 def _library(required: bool = False):
-    global _lib
+    global _lib, _ready, _error
     with _lock:
         if _lib is None:
             try:
@@ -142,19 +144,15 @@ def _library(required: bool = False):
                     fn.restype = None
                     fn.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_int64] + \
                         [ctypes.c_void_p] * 12
-                _lib = lib
+                _lib, _ready = lib, True
             except (OSError, RuntimeError) as err:
-                _lib = False
-                _lib_error[0] = str(err)
+                _lib, _error = False, str(err)
                 if not required:
                     warnings.warn(f"quadtorch: the native full model is not available, the torch code runs "
                                   f"instead (slower): {err}", RuntimeWarning, stacklevel=3)
         if _lib is False and required:
-            raise RuntimeError(f"native=on, but the native full model is not available: {_lib_error[0]}")
+            raise RuntimeError(f"native=on, but the native full model is not available: {_error}")
         return _lib or None
-
-
-_lib_error = [""]
 
 
 def applicable(*tensors: Tensor) -> bool:
@@ -168,7 +166,7 @@ def applicable(*tensors: Tensor) -> bool:
     if torch.is_grad_enabled() and any(x.requires_grad for x in tensors if isinstance(x, Tensor)):
         return False
     if torch.compiler.is_compiling():
-        return bool(_lib)          # built by prepare() before tracing: no compiler call inside a graph
+        return _ready              # built by prepare() before tracing: no compiler call inside a graph
     return _library(required=_mode == "on") is not None
 
 
