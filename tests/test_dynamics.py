@@ -7,9 +7,8 @@ import pytest
 import torch
 
 from conftest import exp_ref, hover_state, load_group, make_task, random_full_state, random_rotations, skew_ref
-from quadtorch.dynamics import native
 from quadtorch.dynamics import (QuadrotorDynamics, QuadrotorParams, QuadState, SimpleStep, SurrogateStep,
-                                delay_schedule, full_interval, full_substep, simple_step, surrogate_step)
+                                delay_schedule, full_interval, full_substep, native, simple_step, surrogate_step)
 from quadtorch.errors import ConfigError
 from quadtorch.utils.rotations import exp_so3
 
