@@ -62,6 +62,26 @@ def test_native_interval_equals_the_torch_code(dtype, randomised):
     assert not torch.equal(end.R, whole.R)   # the split did change the command
 
 
+def test_rows_of_any_stride_are_read_in_place():
+    """The kernel reads each input row with its own stride: its own output rows (views into one
+    [N, 25] tensor), a broadcast attitude (row stride 0) and a column-major one give the torch
+    code's values."""
+    P, _, s, before, after, split, ts, ds, _ = _case(torch.float64, n=9)
+    with native.using("on"):
+        first, _ = full_interval_split(s, before, after, split, 20, ts, ds, P, 0.001)
+    assert first.p.stride(0) == native.STATE_WIDTH            # views into the kernel's rows
+    flat = s._replace(R=torch.eye(3, dtype=torch.float64).expand(9, 3, 3))
+    column = s._replace(R=s.R.transpose(-1, -2).contiguous().transpose(-1, -2))
+    for state in (first, flat, column):
+        runs = []
+        for mode in ("on", "off"):
+            with native.using(mode):
+                runs.append(full_interval_split(state, before[:, :], after.t().contiguous().t(), split, 20, ts, ds,
+                                                P, 0.001))
+        _close(runs[0][0], runs[1][0], torch.float64)
+        _close(runs[0][1], runs[1][1], torch.float64)
+
+
 def test_native_runs_only_where_no_graph_is_needed():
     """With inputs that require grad and grad enabled, the torch code runs (its graph reaches the
     inputs); without grad, the kernel (no graph)."""

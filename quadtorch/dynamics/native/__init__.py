@@ -44,6 +44,7 @@ FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-t
 # per-vehicle parameter rows and constants, in the order of the enums of full_model.cpp
 VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH = 22, 45, 25
 
+_Strides = ctypes.c_int64 * 8     # the row stride of each of the kernel's 8 row inputs
 _mode = "auto"
 _lib = None            # the loaded library, False once building failed
 _ready = False         # _lib loaded (a plain flag: what a traced graph may read)
@@ -143,7 +144,7 @@ def _library(required: bool = False):
                     fn = getattr(lib, name)
                     fn.restype = None
                     fn.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_int64] + \
-                        [ctypes.c_void_p] * 12
+                        [ctypes.c_void_p] * 10 + [_Strides, ctypes.c_void_p, ctypes.c_void_p]
                 _lib, _ready = lib, True
             except (OSError, RuntimeError) as err:
                 _lib, _error = False, str(err)
@@ -194,17 +195,27 @@ def _kernel(p, R, v, omega, motor, acc, before, after, split, vehicle, constants
     out = p.new_empty((n, STATE_WIDTH))
     mid = p.new_empty((n, STATE_WIDTH) if keep_split else (0,))
     # held in locals: a pointer into a temporary copy would outlive the copy
-    inputs = [t.contiguous() for t in (vehicle, constants, p, R, v, omega, motor, acc, before, after)]
+    rows = [_rows(t) for t in (p, R, v, omega, motor, acc, before, after)]
+    params = [t.contiguous() for t in (vehicle, constants)]
     split = None if split is None else split.to(torch.int64).contiguous()
+    strides = _Strides(*(t.stride(0) for t in rows))
     lib = _lib or _library(required=True)
     fn = lib.quadtorch_interval_f64 if p.dtype == torch.float64 else lib.quadtorch_interval_f32
-    ptr = [t.data_ptr() for t in inputs]
-    fn(n, n_substeps, torch.get_num_threads(), ptr[0], VEHICLE_WIDTH if vehicle.shape[0] > 1 else 0, ptr[1],
-       None if split is None else split.data_ptr(), *ptr[2:], out.data_ptr(), mid.data_ptr() if keep_split else None)
+    fn(n, n_substeps, torch.get_num_threads(), params[0].data_ptr(), VEHICLE_WIDTH if vehicle.shape[0] > 1 else 0,
+       params[1].data_ptr(), None if split is None else split.data_ptr(), *(t.data_ptr() for t in rows),
+       strides, out.data_ptr(), mid.data_ptr() if keep_split else None)
     return out, mid
 
 
 _LIBRARY.impl("full_interval", _kernel, "CPU")
+
+
+def _rows(t: Tensor) -> Tensor:
+    """``t`` as the kernel reads it: a row per vehicle, compact inside the row (any row stride,
+    0 for a broadcast); a copy only where it is not."""
+    if t.stride(-1) == 1 and (t.dim() < 3 or t.stride(-2) == t.shape[-1]):
+        return t
+    return t.contiguous()
 
 
 @torch.library.register_fake("quadtorch::full_interval")

@@ -6,8 +6,10 @@
 //
 // Layout: L vehicles share one SIMD register (GCC vector extensions), a group of L vehicles
 // keeps its whole state in registers over all integration steps of the interval; groups run in
-// parallel (OpenMP, the thread pool torch itself uses). Inputs are the QuadState tensors,
-// contiguous; the output is one row of NS values per vehicle (and one for the split state).
+// parallel (OpenMP, the thread pool torch itself uses). Inputs are the QuadState tensors and the
+// two commands, each a row per vehicle with its own row stride ``rs`` (the kernel's own output
+// rows come back in without a copy); the output is one row of NS values per vehicle (and one for
+// the split state).
 #include <cmath>
 #include <cstdint>
 
@@ -23,7 +25,7 @@ enum { A = 0, AINV = 16, DIRS = 32, KF0 = 36, FMIN, FMAX, WMIN, WMAX, JROT, GRAV
 template <typename T, int L>
 void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride, const T *cst,
               const int64_t *split, const T *p, const T *R, const T *v, const T *om, const T *mo, const T *ac,
-              const T *before, const T *after, T *out, T *mid) {
+              const T *before, const T *after, const int64_t *rs, T *out, T *mid) {
   typedef T V __attribute__((vector_size(sizeof(T) * L)));
   const int64_t groups = (N + L - 1) / L;
   // threads only where the work outweighs the fork/join (about 2 us per group and interval)
@@ -34,9 +36,11 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
     V x[3], r[9], u[3], w[3], m[4], a[3], c0[4], c1[4], q[NV], sp;
     for (int l = 0; l < L; l++) {
       const int64_t i = i0 + (l < nl ? l : 0);   // padding lanes repeat a vehicle and are never written back
-      for (int k = 0; k < 3; k++) { x[k][l] = p[3 * i + k]; u[k][l] = v[3 * i + k]; w[k][l] = om[3 * i + k]; a[k][l] = ac[3 * i + k]; }
-      for (int k = 0; k < 9; k++) r[k][l] = R[9 * i + k];
-      for (int k = 0; k < 4; k++) { m[k][l] = mo[4 * i + k]; c0[k][l] = before[4 * i + k]; c1[k][l] = after[4 * i + k]; }
+      for (int k = 0; k < 3; k++) {
+        x[k][l] = p[rs[0] * i + k]; u[k][l] = v[rs[2] * i + k]; w[k][l] = om[rs[3] * i + k]; a[k][l] = ac[rs[5] * i + k];
+      }
+      for (int k = 0; k < 9; k++) r[k][l] = R[rs[1] * i + k];
+      for (int k = 0; k < 4; k++) { m[k][l] = mo[rs[4] * i + k]; c0[k][l] = before[rs[6] * i + k]; c1[k][l] = after[rs[7] * i + k]; }
       for (int k = 0; k < NV; k++) q[k][l] = veh[i * vstride + k];
       sp[l] = split ? T(split[i]) : T(n_sub);
     }
@@ -135,8 +139,8 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
 
 #define QT_ARGS(T) int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride, const T *cst, \
     const int64_t *split, const T *p, const T *R, const T *v, const T *om, const T *mo, const T *ac, \
-    const T *before, const T *after, T *out, T *mid
-#define QT_PASS N, n_sub, nthreads, veh, vstride, cst, split, p, R, v, om, mo, ac, before, after, out, mid
+    const T *before, const T *after, const int64_t *rs, T *out, T *mid
+#define QT_PASS N, n_sub, nthreads, veh, vstride, cst, split, p, R, v, om, mo, ac, before, after, rs, out, mid
 
 extern "C" {
 int quadtorch_layout(int which) { return which == 0 ? int(NV) : which == 1 ? int(NC) : int(NS); }
