@@ -82,6 +82,19 @@ def test_rows_of_any_stride_are_read_in_place():
         _close(runs[0][1], runs[1][1], torch.float64)
 
 
+def test_the_op_refuses_inputs_of_another_shape_or_dtype_by_name():
+    P, _, s, before, after, split, ts, ds, _ = _case(torch.float32, n=5)
+    vehicle, constants = torch.zeros(5, native.VEHICLE_WIDTH), torch.zeros(native.CONSTANT_WIDTH)
+    args = [*s, before, after, split, vehicle, constants, 20, True]
+    native.full_interval_op(*args)
+    for i, bad in ((6, before[:, :3]), (7, after.double()), (1, s.R[:4]), (8, split.float())):
+        wrong = list(args)
+        wrong[i] = bad
+        name = ("p", "R", "v", "omega", "motor", "acc", "before", "after", "split")[i]
+        with pytest.raises(ValueError, match=f"full_interval: {name} must be"):
+            native.full_interval_op(*wrong)
+
+
 def test_native_runs_only_where_no_graph_is_needed():
     """With inputs that require grad and grad enabled, the torch code runs (its graph reaches the
     inputs); without grad, the kernel (no graph)."""

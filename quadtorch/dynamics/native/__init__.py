@@ -192,6 +192,7 @@ def _kernel(p, R, v, omega, motor, acc, before, after, split, vehicle, constants
     state at the split (empty without ``keep_split``), each ``[N, STATE_WIDTH]`` rows of
     ``p, R, v, omega, motor, acc``."""
     n = p.shape[0]
+    _check(n, p.dtype, (p, R, v, omega, motor, acc, before, after, vehicle), constants, split)
     out = p.new_empty((n, STATE_WIDTH))
     mid = p.new_empty((n, STATE_WIDTH) if keep_split else (0,))
     # held in locals: a pointer into a temporary copy would outlive the copy
@@ -208,6 +209,27 @@ def _kernel(p, R, v, omega, motor, acc, before, after, split, vehicle, constants
 
 
 _LIBRARY.impl("full_interval", _kernel, "CPU")
+
+
+_INPUTS = ("p", "R", "v", "omega", "motor", "acc", "before", "after", "vehicle")
+_TAILS = ((3,), (3, 3), (3,), (3,), (4,), (3,), (4,), (4,), (VEHICLE_WIDTH,))
+
+
+def _check(n: int, dtype: torch.dtype, tensors: tuple, constants: Tensor, split: Tensor | None) -> None:
+    """The kernel reads raw memory: a tensor of another shape, dtype or device is refused by name."""
+    for name, t, tail in zip(_INPUTS, tensors, _TAILS):
+        if t.dtype is not dtype or not t.is_cpu or t.shape[1:] != tail or \
+                not (t.shape[0] == n or (name == "vehicle" and t.shape[0] == 1)):
+            _refuse(name, (n, *tail), t, dtype)
+    if constants.dtype is not dtype or not constants.is_cpu or constants.shape != (CONSTANT_WIDTH,):
+        _refuse("constants", (CONSTANT_WIDTH,), constants, dtype)
+    if split is not None and (split.is_floating_point() or not split.is_cpu or split.shape != (n,)):
+        _refuse("split", (n,), split, "an integer dtype")
+
+
+def _refuse(name: str, shape: tuple, t: Tensor, dtype) -> None:
+    raise ValueError(f"quadtorch::full_interval: {name} must be a CPU tensor of shape {shape} and {dtype}, "
+                     f"got {tuple(t.shape)} {t.dtype} on {t.device}")
 
 
 def _rows(t: Tensor) -> Tensor:
