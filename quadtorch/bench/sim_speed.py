@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    native.use(native.from_config({"true": True, "false": False}.get(args.native, args.native)))
+    native.use(native.from_config(args.native))
     device = resolve_device(args.device)
     dtype = torch.float32 if args.dtype == "float32" else torch.float64
     envs = [int(x) for x in args.envs.split(",") if x]

@@ -3,6 +3,10 @@
 One sub-step follows the order of SPEC.md ("Full model"): controller -> rotor thrusts from the
 current rotor speeds -> body drag -> rigid-body update (explicit Euler, exact exponential map
 for the attitude) -> exact first-order rotor step. All tensors are batched ``[N, ...]``.
+
+Where no autograd graph is needed, :func:`full_interval` and :func:`full_interval_split` run the
+same model in the C++ kernel of :mod:`quadtorch.dynamics.native` (the configuration's ``native``);
+a change to the model here must be made there too (tests/test_native.py compares the two).
 """
 from __future__ import annotations
 
@@ -316,10 +320,4 @@ def _native(state: QuadState, before: Tensor, after: Tensor, split: Tensor | Non
     constants = torch.cat((P.allocation.reshape(16), C.allocation_inv.reshape(16), P.directions,
                            torch.tensor(scalars, dtype=like.dtype, device=like.device)))
     end, mid = native.full_interval_op(*state, before, after, split, vehicle, constants, n_substeps, keep_split)
-    return _state_rows(end), _state_rows(mid) if keep_split else None
-
-
-def _state_rows(x: Tensor) -> QuadState:
-    """The ``QuadState`` of the kernel's rows ``[N, 25]`` (views)."""
-    p, R, v, omega, motor, acc = x.split((3, 9, 3, 3, 4, 3), -1)
-    return QuadState(p, R.unflatten(-1, (3, 3)), v, omega, motor, acc)
+    return QuadState(*native.state_rows(end)), QuadState(*native.state_rows(mid)) if keep_split else None

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import hashlib
+import math
 import os
 import platform
 import shutil
@@ -42,7 +43,10 @@ SOURCE = Path(__file__).with_name("full_model.cpp")
 FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fopenmp",
          "-shared", "-fPIC")
 # per-vehicle parameter rows and constants, in the order of the enums of full_model.cpp
-VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH = 22, 45, 25
+VEHICLE_WIDTH, CONSTANT_WIDTH = 22, 45
+# one row of the kernel's state: p, R (row-major), v, omega, motor, acc (the QuadState fields)
+STATE_SHAPES = ((3,), (3, 3), (3,), (3,), (4,), (3,))
+STATE_WIDTH = sum(math.prod(s) for s in STATE_SHAPES)
 
 _Strides = ctypes.c_int64 * 8     # the row stride of each of the kernel's 8 row inputs
 _mode = "auto"
@@ -63,7 +67,9 @@ def use(mode: str) -> None:
 
 
 def from_config(value) -> str:
-    """The mode of the configuration's ``native`` value: ``auto``, or a boolean (``true``: ``on``)."""
+    """The mode of the configuration's ``native`` value: ``auto``, or a boolean (``true``: ``on``;
+    also as the text ``true`` / ``false`` of a command line)."""
+    value = {"true": True, "false": False}.get(value, value) if isinstance(value, str) else value
     if isinstance(value, bool):
         return "on" if value else "off"
     if value in MODES:
@@ -196,7 +202,7 @@ def _kernel(p, R, v, omega, motor, acc, before, after, split, vehicle, constants
     out = p.new_empty((n, STATE_WIDTH))
     mid = p.new_empty((n, STATE_WIDTH) if keep_split else (0,))
     # held in locals: a pointer into a temporary copy would outlive the copy
-    rows = [_rows(t) for t in (p, R, v, omega, motor, acc, before, after)]
+    rows = [_compact(t) for t in (p, R, v, omega, motor, acc, before, after)]
     params = [t.contiguous() for t in (vehicle, constants)]
     split = None if split is None else split.to(torch.int64).contiguous()
     strides = _Strides(*(t.stride(0) for t in rows))
@@ -212,7 +218,7 @@ _LIBRARY.impl("full_interval", _kernel, "CPU")
 
 
 _INPUTS = ("p", "R", "v", "omega", "motor", "acc", "before", "after", "vehicle")
-_TAILS = ((3,), (3, 3), (3,), (3,), (4,), (3,), (4,), (4,), (VEHICLE_WIDTH,))
+_TAILS = (*STATE_SHAPES, (4,), (4,), (VEHICLE_WIDTH,))
 
 
 def _check(n: int, dtype: torch.dtype, tensors: tuple, constants: Tensor, split: Tensor | None) -> None:
@@ -232,7 +238,7 @@ def _refuse(name: str, shape: tuple, t: Tensor, dtype) -> None:
                      f"got {tuple(t.shape)} {t.dtype} on {t.device}")
 
 
-def _rows(t: Tensor) -> Tensor:
+def _compact(t: Tensor) -> Tensor:
     """``t`` as the kernel reads it: a row per vehicle, compact inside the row (any row stride,
     0 for a broadcast); a copy only where it is not."""
     if t.stride(-1) == 1 and (t.dim() < 3 or t.stride(-2) == t.shape[-1]):
@@ -249,3 +255,9 @@ def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_su
 def full_interval_op(*args):
     """``torch.ops.quadtorch.full_interval``: see :func:`_kernel` (the C++ library loaded first)."""
     return torch.ops.quadtorch.full_interval(*args)
+
+
+def state_rows(x: Tensor) -> tuple[Tensor, ...]:
+    """The ``QuadState`` fields of the kernel's rows ``[N, STATE_WIDTH]``, as views."""
+    parts = x.split([math.prod(s) for s in STATE_SHAPES], -1)
+    return tuple(t.unflatten(-1, s) if len(s) > 1 else t for t, s in zip(parts, STATE_SHAPES))

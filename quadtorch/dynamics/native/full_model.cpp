@@ -28,7 +28,7 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
               const T *before, const T *after, const int64_t *rs, T *out, T *mid) {
   typedef T V __attribute__((vector_size(sizeof(T) * L)));
   const int64_t groups = (N + L - 1) / L;
-  // threads only where the work outweighs the fork/join (about 2 us per group and interval)
+  // threads only where the work outweighs OpenMP's fork/join (small batches run on one thread)
   #pragma omp parallel for schedule(static) num_threads(nthreads) if (nthreads > 1 && N * n_sub >= 8192)
   for (int64_t g = 0; g < groups; g++) {
     const int64_t i0 = g * L;
