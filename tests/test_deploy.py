@@ -158,14 +158,16 @@ def test_onboard_controller_issues_the_simulator_loops_commands(tmp_path, obs):
             torch.testing.assert_close(command, u[i], atol=1e-5, rtol=1e-6)
 
 
-@pytest.mark.parametrize("frames", [3, 2])
-def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path, frames):
+@pytest.mark.parametrize("frames, refine, velocity", [(3, 0, "difference"), (2, 0, "difference"), (5, 1, "fit")])
+def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path, frames, refine, velocity):
     """A feature policy with the geometric pose layer in front (policy.geometry): .pt2, ONNX and the
     C header (the layer in double precision C) against the TorchScript policy, on the task's own
-    observations (the layer's fits hold) and on perturbed ones (its flag drops)."""
+    observations (the layer's fits hold), on slightly noisy ones (the Gauss-Newton steps move the
+    pose) and on perturbed ones (its flag drops)."""
     from quadtorch.config import load_config
     from quadtorch.policies.geometry import EXTRA_INPUTS, FeaturePoseInputs
-    geo = {**load_config(["algo=bptt", "obs=features"]).policy.geometry, "frames": frames}
+    geo = {**load_config(["algo=bptt", "obs=features"]).policy.geometry, "frames": frames, "refine": refine,
+           "velocity": velocity}
     task = make_task(500, obs="features", randomize=True)
     torch.manual_seed(0)
     policy = MLPPolicy(task.obs_dim, [64, 48], task.u_hover, "relu", out_init_scale=0.5,
@@ -176,7 +178,8 @@ def test_geometric_feature_policy_computes_the_same_in_every_format(tmp_path, fr
         state, _ = task.task.step(state, hover, task.generator, auto_reset=False)
     raw = task.raw_observation(state).float()
     g = torch.Generator().manual_seed(1)
-    x = torch.cat((raw, raw[:100] + 0.05 * torch.randn(100, raw.shape[1], generator=g)))
+    x = torch.cat((raw, raw[:100] + 0.05 * torch.randn(100, raw.shape[1], generator=g),
+                   raw[100:200] + 0.002 * torch.randn(100, raw.shape[1], generator=g)))
     module = load_exported(export_policy(policy, task, str(tmp_path / "policy.pt")))
     out = export_all(module, tmp_path)
     with torch.no_grad():

@@ -9,7 +9,8 @@ from conftest import make_task
 from quadtorch.config import load_config
 from quadtorch.errors import ConfigError
 from quadtorch.policies.geometry import EXTRA_INPUTS, FeaturePoseInputs
-from quadtorch.sensors.pose import camera_unproject, pose_from_ground_points, smallest_eigenvector
+from quadtorch.sensors.pose import (bearing_errors, camera_unproject, pose_from_ground_points, refine_pose,
+                                    smallest_eigenvector, solve_spd)
 
 
 GEO = dict(load_config(["algo=bptt", "obs=features"]).policy.geometry)    # the default's settings
@@ -139,3 +140,92 @@ def test_geometry_settings_are_refused_by_name():
         FeaturePoseInputs.from_task(make_task(2, obs="features"), {**GEO, "frames": 9})
     with pytest.raises(ConfigError, match="policy.geometry.max_residual"):
         FeaturePoseInputs.from_task(make_task(2, obs="features"), {**GEO, "max_residual": 0.0})
+
+
+def test_solve_spd_matches_linalg_solve():
+    g = torch.Generator().manual_seed(3)
+    A = torch.randn(300, 12, 6, generator=g, dtype=torch.float64)
+    H = A.transpose(-1, -2) @ A + 1e-3 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(300, 6, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(solve_spd(H, b), torch.linalg.solve(H, b.unsqueeze(-1)).squeeze(-1), atol=1e-9, rtol=1e-9)
+
+
+def _noisy_views(px: float, n: int = 2000):
+    """True poses and the bearings of their features with ``px`` pixels of Gaussian noise."""
+    task = _task64(n)
+    q = task.task.reset(task.generator, init="default").quad
+    cam = task.camera
+    uv, _ = cam.project_camera(cam.world_to_camera(task.feature_points, q.p, q.R))
+    g = torch.Generator().manual_seed(4)
+    uv = uv + px * torch.randn(uv.shape, generator=g, dtype=uv.dtype)
+    size = torch.tensor([cam.width, cam.height], dtype=torch.float64)
+    inside = ((uv >= 0) & (uv <= size)).all(-1).all(-1)      # every feature in the image
+    return task, q, camera_unproject(cam, uv / size * 2.0 - 1.0), inside
+
+
+def test_refined_pose_is_exact_without_noise_and_better_with_it():
+    task, q, b, inside = _noisy_views(0.0)
+    pts, R_cb = task.feature_points, task.camera.R_cam_body
+    p0, R0 = pose_from_ground_points(b, pts, R_cb)
+    p, R = refine_pose(b, pts, p0, R0, R_cb, 3)
+    seen = (p0 - q.p).norm(dim=-1) < 1e-6
+    assert seen.float().mean() > 0.95
+    assert (p[seen] - q.p[seen]).abs().max() < 1e-8 and (R[seen] - q.R[seen]).abs().max() < 1e-8
+
+    task, q, b, _ = _noisy_views(1.0)                      # the same views, measured with 1 px of noise
+    p0, R0 = pose_from_ground_points(b, pts, R_cb)
+    p, R = refine_pose(b, pts, p0, R0, R_cb, 3)
+    cost = lambda p, R: bearing_errors(b, pts, p, R_cb @ R.transpose(-1, -2)).square().sum(-1)
+    assert torch.all(cost(p, R) <= cost(p0, R0))          # never worse than the linear solve
+    seen = seen & inside
+    assert seen.float().mean() > 0.3
+    err0, err = (p0 - q.p).norm(dim=-1)[seen], (p - q.p).norm(dim=-1)[seen]
+    # the linear solve's heavy tail (badly conditioned views) is what the refinement removes
+    assert err.quantile(0.9) < 0.5 * err0.quantile(0.9)
+    assert err.median() <= err0.median()
+
+
+def test_refined_pose_gradient_matches_finite_differences():
+    task, q, b, _ = _noisy_views(1.0, 3)
+    pts, R_cb = task.feature_points, task.camera.R_cam_body
+    b = b.detach().requires_grad_(True)
+
+    def f(b):
+        b = b / b.norm(dim=-1, keepdim=True)
+        return refine_pose(b, pts, *pose_from_ground_points(b, pts, R_cb), R_cb, 2)
+
+    assert torch.autograd.gradcheck(f, (b,), eps=1e-6, atol=1e-5)
+
+
+def test_fitted_velocity_uses_the_distinct_frames_only():
+    geo = {**GEO, "frames": 5, "refine": 2, "velocity": "fit"}
+    task = make_task(64, obs="features", randomize=True, seed=0)
+    fit, diff = FeaturePoseInputs.from_task(task, geo), FeaturePoseInputs.from_task(task, {**GEO, "frames": 2, "refine": 2})
+    state = task.task.reset(task.generator, init="default")
+    vel = lambda layer, s: layer(task.observe(s))[:, task.obs_dim + 12:task.obs_dim + 15] * task.v_bound
+    assert vel(fit, state).abs().max() < 1e-4                      # one distinct frame: no motion known
+    hover = task.u_hover.expand(64, 4)
+    state, _ = task.task.step(state, hover, task.generator, auto_reset=False)
+    # two distinct frames (and three copies): the slope through two points, the first-order difference
+    torch.testing.assert_close(vel(fit, state), vel(diff, state), atol=1e-4, rtol=0)
+    for _ in range(5):
+        state, _ = task.task.step(state, hover, task.generator, auto_reset=False)
+    # five distinct frames: the velocity of the window's middle (2 frames back), from noise-free poses
+    x = fit(task.observe(state))
+    ok = x[:, -1] == 1.0
+    assert ok.float().mean() > 0.9
+    t = task.state_targets(state)
+    assert (x[ok, task.obs_dim:task.obs_dim + 12] - t[ok, :12]).abs().max() < 2e-3
+    v = vel(fit, state)[ok]
+    assert (v - state.quad.v[ok]).norm(dim=-1).median() < 0.5     # 40 ms behind a free-falling start
+
+
+def test_refine_and_velocity_settings_are_refused_by_name():
+    task = make_task(2, obs="features")
+    for bad in (-1, 1.5, True, 99):
+        with pytest.raises(ConfigError, match="policy.geometry.refine"):
+            FeaturePoseInputs.from_task(task, {**GEO, "refine": bad})
+    with pytest.raises(ConfigError, match="policy.geometry.velocity"):
+        FeaturePoseInputs.from_task(task, {**GEO, "velocity": "kalman"})
+    with pytest.raises(ConfigError, match="policy.geometry.refine"):
+        FeaturePoseInputs.from_task(task, {k: v for k, v in GEO.items() if k != "refine"})

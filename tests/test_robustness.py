@@ -47,6 +47,16 @@ def test_configs_of_earlier_versions_get_the_noise_free_defaults():
     assert old.task.wind.force_std == 0.0
 
 
+def test_feature_configs_of_earlier_versions_keep_the_linear_pose_and_the_difference():
+    cfg = OmegaConf.to_container(load_config(["algo=bptt", "obs=features"]), resolve=True)
+    del cfg["policy"]["geometry"]["refine"], cfg["policy"]["geometry"]["velocity"]
+    old = upgrade_config(OmegaConf.create(cfg))
+    assert old.policy.geometry.refine == 0 and old.policy.geometry.velocity == "difference"
+    from quadtorch.training import resume_changes     # and a resumed run counts them as unchanged
+    assert resume_changes(cfg, load_config(["algo=bptt", "obs=features"])) == []
+    assert resume_changes(cfg, load_config(["algo=bptt", "obs=features", "policy.geometry.refine=2"]))
+
+
 def test_sweep_levels_change_the_flight():
     cfg = load_config(TINY + ["eval.sweep.only=[velocity,thrust]", "eval.sweep.levels.velocity=[0.0,1.0]",
                               "eval.sweep.levels.thrust=[0.05,0.3]"])

@@ -20,7 +20,9 @@ policy:
   geometry:                 # fixed input layer: pose and velocity from the features (no parameters)
     enabled: true
     max_residual: 0.02      # rad: a frame whose fitted pose misses a bearing by more is not trusted (flag 0)
-    frames: 3               # newest frames solved for the pose (velocity by a backward difference)
+    frames: 3               # newest frames solved for the pose (and the velocity)
+    refine: 0               # Gauss-Newton steps on the bearing error after the linear pose solve (pixel noise)
+    velocity: difference    # difference: backward difference of the 3 newest poses | fit: least-squares slope over `frames`
     detach: true            # BPTT's gradient does not flow back through the layer
 algo:
   lr: 3.0e-4

@@ -65,11 +65,15 @@ def state_labels(state: TaskState, goal: Tensor) -> Tensor:
 def collect_labelled(task: HoverTask, actor: Callable[[Tensor], Tensor], teacher: Callable[[Tensor], Tensor],
                      actor_is_teacher: bool | float, episodes: torch.Generator,
                      generator: torch.Generator | None = None, with_state: bool = False,
-                     stepper: Stepper | None = None) -> tuple[Tensor, ...]:
+                     stepper: Stepper | None = None, inputs: Callable[[Tensor], Tensor] | None = None
+                     ) -> tuple[Tensor, ...]:
     """One episode of every environment flown by the teacher or by ``actor`` (the student, on the
     task's observation); returns the observations and the teacher's actions at the visited states
     (and, ``with_state``, the :func:`state_labels` there). Runs on the task's pure interface
     (``reset`` / ``step``, through ``stepper`` when given: a compiled one).
+
+    ``inputs``: a fixed layer in front of the actor (the student's geometric layer): the returned
+    observations are ``inputs(obs)`` and ``actor`` acts on them, so the layer runs once per step.
 
     ``actor_is_teacher`` is a bool, or the probability that an environment is flown by the teacher
     for the whole episode (drawn per environment from ``generator``). ``episodes``: the generator of
@@ -87,11 +91,12 @@ def collect_labelled(task: HoverTask, actor: Callable[[Tensor], Tensor], teacher
     xs, ys, ss = [], [], []
     for _ in range(task.episode_steps):
         u_teacher = teacher(task.raw_state_observation(state))
-        xs.append(obs)
+        x = obs if inputs is None else inputs(obs)
+        xs.append(x)
         ys.append(u_teacher)
         if with_state:
             ss.append(state_labels(state, task.goal))
-        u = torch.where(by_teacher, u_teacher, actor(obs))
+        u = torch.where(by_teacher, u_teacher, actor(x))
         state, out = step.step(state, u, rng, auto_reset=True)
         obs = out.obs
     if with_state:
@@ -155,12 +160,10 @@ def dagger(task: HoverTask, student: nn.Module, teacher: Callable[[Tensor], Tens
                 group["lr"] = lr_final + (lr - lr_final) * 0.5 * (1.0 + math.cos(math.pi * r / (rounds - 1)))
         student.eval()
         by_teacher = True if r == 0 else (beta ** r if beta > 0 else False)
-        Xn, Yn, *Sn = collect_labelled(task, student, teacher, by_teacher, episodes, generator=g,
-                                       with_state=aux is not None, stepper=stepper)
+        # with a fixed input layer the pairs hold its output (the fit passes them through the learned layers only)
+        Xn, Yn, *Sn = collect_labelled(task, student if inputs is None else model, teacher, by_teacher, episodes,
+                                       generator=g, with_state=aux is not None, stepper=stepper, inputs=inputs)
         Yn = task.scale_actions(Yn)
-        if inputs is not None:
-            with torch.no_grad():
-                Xn = torch.cat([inputs(x) for x in Xn.split(65536)])
         if aux is not None:                    # targets: scaled actions, then the state labels
             Yn = torch.cat((Yn, Sn[0]), dim=-1)
         X = Xn if X is None else torch.cat((X, Xn))

@@ -72,9 +72,13 @@ def sweep_kinds(cfg: DictConfig) -> list[str]:
 
 def upgrade_config(cfg: DictConfig) -> DictConfig:
     """``cfg`` with the keys that configs stored by earlier versions lack: ``task.noise`` and
-    ``task.wind`` blocks with every level 0 (they flew without either) and the ``eval.sweep`` of today's
-    ``conf/eval/default.yaml`` (the sweep is not a property of the run)."""
-    if "noise" in cfg.task and "wind" in cfg.task and "sweep" in cfg.eval and cfg.task.get("delay") is not None:
+    ``task.wind`` blocks with every level 0 (they flew without either), the ``eval.sweep`` of today's
+    ``conf/eval/default.yaml`` (the sweep is not a property of the run) and the geometric layer's
+    ``refine: 0`` and ``velocity: difference`` (what it computed before it had them)."""
+    geo = OmegaConf.select(cfg, "policy.geometry")
+    old_geo = geo is not None and ("refine" not in geo or "velocity" not in geo)
+    if "noise" in cfg.task and "wind" in cfg.task and "sweep" in cfg.eval and cfg.task.get("delay") is not None \
+            and not old_geo:
         return cfg
     cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     if "noise" not in cfg.task:
@@ -85,6 +89,9 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
         cfg.task.delay = cfg.obs.delay
     if "sweep" not in cfg.eval:
         cfg.eval.sweep = OmegaConf.load(config_dir() / "eval" / "default.yaml").sweep
+    if old_geo:
+        cfg.policy.geometry.setdefault("refine", 0)
+        cfg.policy.geometry.setdefault("velocity", "difference")
     return cfg
 
 

@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from quadtorch.errors import ConfigError
 from quadtorch.policies.mlp import ExportedPolicy, mlp
 from quadtorch.utils.checkpoint import write_atomic
+from quadtorch.utils.rotations import _SMALL_ANGLE_SQ
 
 def load_exported(path: str | Path) -> nn.Module:
     """An exported TorchScript policy (``policy.pt`` of a run), refused naming ``policy`` if it is not one."""
@@ -93,7 +94,26 @@ def _c_geometry(g: nn.Module) -> str:
     alpha = float(g.alpha)
     clamp_r2 = (f"    if (r2 > {lit((1.0 - 1e-6) / (2.0 * alpha - 1.0))}) r2 = {lit((1.0 - 1e-6) / (2.0 * alpha - 1.0))};\n"
                 if alpha > 0.5 else "")
-    if k < 3:
+    if getattr(g, "velocity_fit", False):     # least-squares slope over the distinct frames, as the layer
+        velocity = f"""    double w[{k}], tm = 0.0, sw = 0.0, den = 0.0, v[3] = {{0.0, 0.0, 0.0}};
+    w[0] = 1.0;
+    for (int f = 1; f < {k}; ++f) {{
+        double d = 0.0;
+        for (int i = 0; i < 2 * {m}; ++i) {{
+            double e = fabs((double)obs[(f - 1) * 2 * {m} + i] - (double)obs[f * 2 * {m} + i]);
+            if (e > d) d = e;
+        }}
+        w[f] = d >= 1e-6 ? w[f - 1] : 0.0;
+    }}
+    for (int f = 0; f < {k}; ++f) {{ tm += w[f] * (-{lit(g.dt)} * f); sw += w[f]; }}
+    tm /= sw;
+    for (int f = 0; f < {k}; ++f) {{
+        double tc = w[f] * (-{lit(g.dt)} * f - tm);
+        den += tc * tc;
+        for (int c = 0; c < 3; ++c) v[c] += tc * p[f][c];
+    }}
+    for (int c = 0; c < 3; ++c) v[c] = den > 0.0 ? v[c] / (den > 1e-30 ? den : 1e-30) : 0.0;"""
+    elif k < 3:
         velocity = f"""    double v[3];
     for (int c = 0; c < 3; ++c) v[c] = (p[0][c] - p[1][c]) / {lit(g.dt)};"""
     else:     # first order while the history holds copies of the first frame, as the layer
@@ -106,6 +126,116 @@ def _c_geometry(g: nn.Module) -> str:
     for (int c = 0; c < 3; ++c)
         v[c] = same < 1e-6 ? (p[0][c] - p[1][c]) / {lit(g.dt)}
                            : (3.0 * p[0][c] - 4.0 * p[1][c] + p[2][c]) / {lit(2.0 * g.dt)};"""
+    refine = ""
+    helpers = ""
+    if int(getattr(g, "refine", 0)) > 0:
+        refine = f"""    /* Gauss-Newton on the bearing error (quadtorch.sensors.pose.refine_pose): a step is kept where it lowers it. */
+    double cost = quadtorch_geo_cost(b, p, M);
+    for (int it = 0; it < {int(g.refine)}; ++it) {{
+        double Hm[6][6] = {{{{0.0}}}}, gr[6] = {{0.0}}, st[6], Mn[3][3], pn[3], E[3][3];
+        for (int i = 0; i < {m}; ++i) {{
+            double d[3], X[3], u[3], P[3][3], J[3][6];
+            for (int c = 0; c < 3; ++c) d[c] = quadtorch_geo_points[i][c] - p[c];
+            for (int r = 0; r < 3; ++r) X[r] = M[r][0] * d[0] + M[r][1] * d[1] + M[r][2] * d[2];
+            double n = quadtorch_geo_norm3(X);
+            if (n < 1e-12) n = 1e-12;
+            for (int c = 0; c < 3; ++c) u[c] = X[c] / n;
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 3; ++c) P[r][c] = ((r == c ? 1.0 : 0.0) - u[r] * u[c]) / n;
+            double S[3][3] = {{{{0.0, -X[2], X[1]}}, {{X[2], 0.0, -X[0]}}, {{-X[1], X[0], 0.0}}}};
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 3; ++c) {{
+                    double a1 = 0.0, a2 = 0.0;
+                    for (int w = 0; w < 3; ++w) {{ a1 += P[r][w] * S[w][c]; a2 += P[r][w] * M[w][c]; }}
+                    J[r][c] = -a1;
+                    J[r][3 + c] = -a2;
+                }}
+            for (int r = 0; r < 3; ++r) {{
+                double e = u[r] - b[i][r];
+                for (int a = 0; a < 6; ++a) {{
+                    gr[a] += J[r][a] * e;
+                    for (int c = 0; c < 6; ++c) Hm[a][c] += J[r][a] * J[r][c];
+                }}
+            }}
+        }}
+        for (int a = 0; a < 6; ++a) Hm[a][a] += 1e-9;
+        quadtorch_geo_solve6(Hm, gr, st);
+        for (int a = 0; a < 6; ++a) st[a] = -st[a];
+        quadtorch_geo_exp(st, E);
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c) Mn[r][c] = E[r][0] * M[0][c] + E[r][1] * M[1][c] + E[r][2] * M[2][c];
+        for (int c = 0; c < 3; ++c) pn[c] = p[c] + st[3 + c];
+        double cn = quadtorch_geo_cost(b, pn, Mn);
+        if (cn < cost) {{
+            cost = cn;
+            for (int r = 0; r < 3; ++r) {{ p[r] = pn[r]; for (int c = 0; c < 3; ++c) M[r][c] = Mn[r][c]; }}
+        }}
+    }}
+"""
+        helpers = f"""/* Sum of squared bearing errors of the pose (p, M world -> camera). */
+static double quadtorch_geo_cost(double b[{m}][3], const double p[3], double M[3][3])   /* (C99: no const 2-D arrays) */
+{{
+    double total = 0.0;
+    for (int i = 0; i < {m}; ++i) {{
+        double d[3], X[3];
+        for (int c = 0; c < 3; ++c) d[c] = quadtorch_geo_points[i][c] - p[c];
+        for (int r = 0; r < 3; ++r) X[r] = M[r][0] * d[0] + M[r][1] * d[1] + M[r][2] * d[2];
+        double n = quadtorch_geo_norm3(X);
+        if (n < 1e-12) n = 1e-12;
+        double e = 0.0;
+        for (int c = 0; c < 3; ++c) e += (X[c] / n - b[i][c]) * (X[c] / n - b[i][c]);
+        total += e;
+    }}
+    return total;
+}}
+
+/* x = H^-1 g for symmetric positive definite H (Cholesky), as quadtorch.sensors.pose.solve_spd. */
+static void quadtorch_geo_solve6(double H[6][6], const double g[6], double x[6])
+{{
+    double L[6][6] = {{{{0.0}}}}, y[6];
+    for (int j = 0; j < 6; ++j) {{
+        double d = H[j][j];
+        for (int k = 0; k < j; ++k) d -= L[j][k] * L[j][k];
+        L[j][j] = sqrt(d > 1e-30 ? d : 1e-30);
+        for (int i = j + 1; i < 6; ++i) {{
+            double e = H[i][j];
+            for (int k = 0; k < j; ++k) e -= L[i][k] * L[j][k];
+            L[i][j] = e / L[j][j];
+        }}
+    }}
+    for (int i = 0; i < 6; ++i) {{
+        double e = g[i];
+        for (int k = 0; k < i; ++k) e -= L[i][k] * y[k];
+        y[i] = e / L[i][i];
+    }}
+    for (int i = 5; i >= 0; --i) {{
+        double e = y[i];
+        for (int k = i + 1; k < 6; ++k) e -= L[k][i] * x[k];
+        x[i] = e / L[i][i];
+    }}
+}}
+
+/* exp([w]x) of the first three entries of w (Rodrigues, Taylor branch near zero as quadtorch.utils.rotations). */
+static void quadtorch_geo_exp(const double w[3], double E[3][3])
+{{
+    double th2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2], a, c;
+    if (th2 < {lit(_SMALL_ANGLE_SQ)}) {{
+        a = 1.0 - th2 / 6.0;
+        c = 0.5 - th2 / 24.0;
+    }} else {{
+        double th = sqrt(th2);
+        a = sin(th) / th;
+        c = (1.0 - cos(th)) / th2;
+    }}
+    double K[3][3] = {{{{0.0, -w[2], w[1]}}, {{w[2], 0.0, -w[0]}}, {{-w[1], w[0], 0.0}}}};
+    for (int r = 0; r < 3; ++r)
+        for (int s = 0; s < 3; ++s) {{
+            double kk = K[r][0] * K[0][s] + K[r][1] * K[1][s] + K[r][2] * K[2][s];
+            E[r][s] = (r == s ? 1.0 : 0.0) + a * K[r][s] + c * kk;
+        }}
+}}
+
+"""
     return f"""#define QUADTORCH_GEO_POINTS {m}
 static const double quadtorch_geo_points[{m}][3] = {rows(pts)};
 static const double quadtorch_geo_R_cb[3][3] = {rows(g.R_cam_body.detach().double())};
@@ -114,9 +244,10 @@ static const double quadtorch_geo_p_offset[3] = {vec(g.p_offset.detach().double(
 
 static double quadtorch_geo_norm3(const double v[3]) {{ return sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]); }}
 
+{helpers}
 /* Pose (p, R body -> world) of one frame [x0, y0, x1, y1, ...] (normalised image coordinates) and
  * the largest bearing residual of the fit: unprojection, direct linear transform of the homography
- * (smallest eigenvector by repeated squaring), Gram-Schmidt, as quadtorch.sensors.pose. */
+ * (smallest eigenvector by repeated squaring), Gram-Schmidt{", Gauss-Newton" if refine else ""}, as quadtorch.sensors.pose. */
 static double quadtorch_geo_pose(const float *frame, double p[3], double R[3][3])
 {{
     double b[{m}][3], S[9][9] = {{{{0.0}}}}, B[9][9], T[9][9], h[9];
@@ -185,13 +316,13 @@ static double quadtorch_geo_pose(const float *frame, double p[3], double R[3][3]
     e3[2] = e1[0] * e2[1] - e1[1] * e2[0];
     double M[3][3];    /* world -> camera, columns e1 e2 e3 */
     for (int r = 0; r < 3; ++r) {{ M[r][0] = e1[r]; M[r][1] = e2[r]; M[r][2] = e3[r]; }}
-    for (int r = 0; r < 3; ++r)
+    for (int r = 0; r < 3; ++r) p[r] = -(M[0][r] * t[0] + M[1][r] * t[1] + M[2][r] * t[2]);
+{refine}    for (int r = 0; r < 3; ++r)
         for (int c = 0; c < 3; ++c) {{
             double acc = 0.0;
             for (int w = 0; w < 3; ++w) acc += M[w][r] * quadtorch_geo_R_cb[w][c];
             R[r][c] = acc;
         }}
-    for (int r = 0; r < 3; ++r) p[r] = -(M[0][r] * t[0] + M[1][r] * t[1] + M[2][r] * t[2]);
     double worst = 0.0;
     for (int i = 0; i < {m}; ++i) {{
         double d[3], X[3];

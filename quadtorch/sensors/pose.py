@@ -6,7 +6,9 @@ of the (coplanar, ``z = 0``) ground points determine the homography ``H ~ [m1 m2
 ``X_cam = M (P - p)``, ``M = R_cam_body R^T`` (direct linear transform, smallest eigenvector of
 ``A^T A``), and ``M``, ``p`` follow from its columns. Pure, batched, differentiable functions;
 exact (to float rounding) for noise-free observations of points the projection keeps injective
-(in front of the double-sphere cone); least squares under pixel noise.
+(in front of the double-sphere cone). Under pixel noise the linear solve weighs the points by
+their depth and is badly conditioned in some views; :func:`refine_pose` then minimises the
+bearing error itself (Gauss-Newton), which is what the noise is added to.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import torch
 from torch import Tensor
 
 from quadtorch.sensors.camera import DoubleSphereCamera
+from quadtorch.utils.rotations import exp_so3, skew
 
 # squarings of the eigenvector solve: other directions damped by ((c - lambda_1) / c)^(2^40)
 SQUARINGS = 40
@@ -92,3 +95,78 @@ def pose_from_ground_points(bearings: Tensor, points: Tensor, R_cam_body: Tensor
     R = M.transpose(-1, -2) @ R_cam_body.to(M)             # body -> world: M = R_cb R^T
     p = -(M.transpose(-1, -2) @ t.unsqueeze(-1)).squeeze(-1)
     return p, R
+
+
+def bearing_errors(bearings: Tensor, points: Tensor, p: Tensor, M: Tensor) -> Tensor:
+    """Per-point error ``[..., M]`` (chord length of unit vectors, about the angle in rad) between
+    the observed bearings ``[..., M, 3]`` and those of the ground points seen from position
+    ``p [..., 3]`` with world-to-camera rotation ``M [..., 3, 3]``."""
+    X = (M.unsqueeze(-3) @ (points - p.unsqueeze(-2)).unsqueeze(-1)).squeeze(-1)          # [..., M, 3]
+    X = X / torch.linalg.vector_norm(X, dim=-1, keepdim=True).clamp(min=1e-12)
+    return torch.linalg.vector_norm(X - bearings, dim=-1)
+
+
+def solve_spd(H: Tensor, g: Tensor) -> Tensor:
+    """``H^-1 g`` for symmetric positive definite ``H [..., K, K]`` and ``g [..., K]`` by Cholesky,
+    written out with element-wise operations (small ``K``): it exports to ONNX and to C, where
+    ``torch.linalg.solve`` does not."""
+    K = H.shape[-1]
+    zero = torch.zeros_like(g[..., 0])
+    L: list[list[Tensor]] = []                            # L[i][j], j <= i (zeros above)
+    for i in range(K):
+        L.append([zero for _ in range(K)])
+    for j in range(K):
+        d = H[..., j, j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        L[j][j] = torch.sqrt(d.clamp(min=1e-30))
+        for i in range(j + 1, K):
+            e = H[..., i, j]
+            for k in range(j):
+                e = e - L[i][k] * L[j][k]
+            L[i][j] = e / L[j][j]
+    y: list[Tensor] = []
+    for i in range(K):                                    # L y = g
+        e = g[..., i]
+        for k in range(i):
+            e = e - L[i][k] * y[k]
+        y.append(e / L[i][i])
+    x: list[Tensor] = [zero for _ in range(K)]
+    for i in range(K - 1, -1, -1):                        # L^T x = y
+        e = y[i]
+        for k in range(i + 1, K):
+            e = e - L[k][i] * x[k]
+        x[i] = e / L[i][i]
+    return torch.stack(x, dim=-1)
+
+
+def refine_pose(bearings: Tensor, points: Tensor, p: Tensor, R: Tensor, R_cam_body: Tensor,
+                iterations: int) -> tuple[Tensor, Tensor]:
+    """``(p, R)`` after ``iterations`` Gauss-Newton steps on the squared bearing error
+    ``sum_i |normalize(M (P_i - p)) - b_i|^2`` (``M = R_cam_body R^T``) from the linear estimate
+    ``(p, R)``; the rotation is updated on the left, ``M <- exp([w]x) M``. A step is kept only
+    where it lowers that error (a view the linear solve got badly wrong stays so, and its bearing
+    residual flags it), so the result is never worse than the start."""
+    R_cb = R_cam_body.to(R)
+    M = R_cb @ R.transpose(-1, -2)
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    damping = 1e-9 * torch.eye(6, dtype=R.dtype, device=R.device)
+    cost = bearing_errors(bearings, points, p, M).square().sum(-1)
+    for _ in range(iterations):
+        X = (M.unsqueeze(-3) @ (points - p.unsqueeze(-2)).unsqueeze(-1)).squeeze(-1)      # [..., m, 3]
+        n = torch.linalg.vector_norm(X, dim=-1, keepdim=True).clamp(min=1e-12)
+        u = X / n
+        P = (eye - u.unsqueeze(-1) * u.unsqueeze(-2)) / n.unsqueeze(-1)                 # d normalize / dX
+        J = torch.cat((-(P @ skew(X)), -(P @ M.unsqueeze(-3))), dim=-1)                # [..., m, 3, 6]: (w, p)
+        J = J.flatten(-3, -2)
+        r = (u - bearings).flatten(-2)
+        H = J.transpose(-1, -2) @ J + damping
+        step = -solve_spd(H, (J.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1))
+        M_new = exp_so3(step[..., :3]) @ M
+        p_new = p + step[..., 3:]
+        cost_new = bearing_errors(bearings, points, p_new, M_new).square().sum(-1)
+        better = cost_new < cost
+        M = torch.where(better.unsqueeze(-1).unsqueeze(-1), M_new, M)
+        p = torch.where(better.unsqueeze(-1), p_new, p)
+        cost = torch.where(better, cost_new, cost)
+    return p, M.transpose(-1, -2) @ R_cb

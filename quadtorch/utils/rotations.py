@@ -50,9 +50,10 @@ def matmul3(A: Tensor, B: Tensor) -> Tensor:
     return (A.unsqueeze(-1) * B.unsqueeze(-3)).sum(-2)
 
 
-def _rodrigues_coefficients(theta_sq: Tensor) -> tuple[Tensor, Tensor]:
-    """``sin(t)/t`` and ``(1 - cos t)/t^2`` with a Taylor branch near zero."""
-    small = theta_sq < _SMALL_ANGLE_SQ
+def _rodrigues_coefficients(theta_sq: Tensor, small_sq: float = _SMALL_ANGLE_SQ) -> tuple[Tensor, Tensor]:
+    """``sin(t)/t`` and ``(1 - cos t)/t^2`` with a Taylor branch below ``small_sq`` (an argument, not
+    the global, so that TorchScript compiles it: the geometric layer's pose refinement uses it)."""
+    small = theta_sq < small_sq
     safe_sq = torch.where(small, torch.ones_like(theta_sq), theta_sq)
     theta = torch.sqrt(safe_sq)
     a = torch.where(small, 1.0 - theta_sq / 6.0, torch.sin(theta) / theta)
