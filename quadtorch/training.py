@@ -290,9 +290,10 @@ def resume_changes(stored: dict, cfg: DictConfig) -> list[str]:
     alter the result (everything but :data:`RESUME_MUTABLE`), as ``key: stored -> given``."""
     old, new = _flatten(stored), _flatten(OmegaConf.to_container(cfg, resolve=True))
     old.setdefault("native", False)     # stored before the C++ full model: those runs ran the torch code
-    if "policy.geometry.enabled" in old:    # stored before these settings: the linear solve and the difference
-        old.setdefault("policy.geometry.refine", 0)
-        old.setdefault("policy.geometry.velocity", "difference")
+    if "policy.geometry.enabled" in old:    # stored before the layer's refine and velocity settings
+        from quadtorch.policies.geometry import LEGACY_SETTINGS
+        for key, value in LEGACY_SETTINGS.items():
+            old.setdefault(f"policy.geometry.{key}", value)
     follows = _flatten(OmegaConf.to_container(cfg, resolve=False))
     # a decay length that follows `iterations` follows it when a run is extended
     extra = tuple(k for k, v in follows.items() if v == "${iterations}")

@@ -175,7 +175,7 @@ def test_refined_pose_is_exact_without_noise_and_better_with_it():
     task, q, b, _ = _noisy_views(1.0)                      # the same views, measured with 1 px of noise
     p0, R0 = pose_from_ground_points(b, pts, R_cb)
     p, R = refine_pose(b, pts, p0, R0, R_cb, 3)
-    cost = lambda p, R: bearing_errors(b, pts, p, R_cb @ R.transpose(-1, -2)).square().sum(-1)
+    cost = lambda p, R: bearing_errors(task.camera.world_to_camera(pts, p, R), b).square().sum(-1)
     assert torch.all(cost(p, R) <= cost(p0, R0))          # never worse than the linear solve
     seen = seen & inside
     assert seen.float().mean() > 0.3

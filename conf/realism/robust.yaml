@@ -22,7 +22,7 @@ task:
     rate_gain_scale: [0.8, 1.2]
   wind:
     force_std: 0.1       # N
-    gust_std: 0.15       # N: above the sweep's middle level 0.1 (docs/results.md, robustness: why)
+    gust_std: 0.15       # N: above the sweep's middle level (docs/results.md, robustness: why)
   feature_gate:          # feature policies: lost and implausible readings keep their previous value
     hold: true           # (what the onboard detector pipeline must do too, docs/deploy.md)
     max_jump: 0.3        # normalised units per frame

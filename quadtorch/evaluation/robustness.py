@@ -74,9 +74,10 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
     """``cfg`` with the keys that configs stored by earlier versions lack: ``task.noise`` and
     ``task.wind`` blocks with every level 0 (they flew without either), the ``eval.sweep`` of today's
     ``conf/eval/default.yaml`` (the sweep is not a property of the run) and the geometric layer's
-    ``refine: 0`` and ``velocity: difference`` (what it computed before it had them)."""
+    settings as it computed before it had them (``LEGACY_SETTINGS``)."""
+    from quadtorch.policies.geometry import LEGACY_SETTINGS
     geo = OmegaConf.select(cfg, "policy.geometry")
-    old_geo = geo is not None and ("refine" not in geo or "velocity" not in geo)
+    old_geo = geo is not None and any(key not in geo for key in LEGACY_SETTINGS)
     if "noise" in cfg.task and "wind" in cfg.task and "sweep" in cfg.eval and cfg.task.get("delay") is not None \
             and not old_geo:
         return cfg
@@ -90,8 +91,8 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
     if "sweep" not in cfg.eval:
         cfg.eval.sweep = OmegaConf.load(config_dir() / "eval" / "default.yaml").sweep
     if old_geo:
-        cfg.policy.geometry.setdefault("refine", 0)
-        cfg.policy.geometry.setdefault("velocity", "difference")
+        for key, value in LEGACY_SETTINGS.items():
+            cfg.policy.geometry.setdefault(key, value)
     return cfg
 
 

@@ -103,7 +103,7 @@ def _c_geometry(g: nn.Module) -> str:
             double e = fabs((double)obs[(f - 1) * 2 * {m} + i] - (double)obs[f * 2 * {m} + i]);
             if (e > d) d = e;
         }}
-        w[f] = d >= 1e-6 ? w[f - 1] : 0.0;
+        w[f] = d >= {lit(g.copy_tol)} ? w[f - 1] : 0.0;
     }}
     for (int f = 0; f < {k}; ++f) {{ tm += w[f] * (-{lit(g.dt)} * f); sw += w[f]; }}
     tm /= sw;
@@ -124,13 +124,13 @@ def _c_geometry(g: nn.Module) -> str:
     }}
     double v[3];
     for (int c = 0; c < 3; ++c)
-        v[c] = same < 1e-6 ? (p[0][c] - p[1][c]) / {lit(g.dt)}
+        v[c] = same < {lit(g.copy_tol)} ? (p[0][c] - p[1][c]) / {lit(g.dt)}
                            : (3.0 * p[0][c] - 4.0 * p[1][c] + p[2][c]) / {lit(2.0 * g.dt)};"""
     refine = ""
     helpers = ""
     if int(getattr(g, "refine", 0)) > 0:
         refine = f"""    /* Gauss-Newton on the bearing error (quadtorch.sensors.pose.refine_pose): a step is kept where it lowers it. */
-    double cost = quadtorch_geo_cost(b, p, M);
+    double cost = quadtorch_geo_errors(b, p, M, (double *)0);
     for (int it = 0; it < {int(g.refine)}; ++it) {{
         double Hm[6][6] = {{{{0.0}}}}, gr[6] = {{0.0}}, st[6], Mn[3][3], pn[3], E[3][3];
         for (int i = 0; i < {m}; ++i) {{
@@ -165,31 +165,14 @@ def _c_geometry(g: nn.Module) -> str:
         for (int r = 0; r < 3; ++r)
             for (int c = 0; c < 3; ++c) Mn[r][c] = E[r][0] * M[0][c] + E[r][1] * M[1][c] + E[r][2] * M[2][c];
         for (int c = 0; c < 3; ++c) pn[c] = p[c] + st[3 + c];
-        double cn = quadtorch_geo_cost(b, pn, Mn);
+        double cn = quadtorch_geo_errors(b, pn, Mn, (double *)0);
         if (cn < cost) {{
             cost = cn;
             for (int r = 0; r < 3; ++r) {{ p[r] = pn[r]; for (int c = 0; c < 3; ++c) M[r][c] = Mn[r][c]; }}
         }}
     }}
 """
-        helpers = f"""/* Sum of squared bearing errors of the pose (p, M world -> camera). */
-static double quadtorch_geo_cost(double b[{m}][3], const double p[3], double M[3][3])   /* (C99: no const 2-D arrays) */
-{{
-    double total = 0.0;
-    for (int i = 0; i < {m}; ++i) {{
-        double d[3], X[3];
-        for (int c = 0; c < 3; ++c) d[c] = quadtorch_geo_points[i][c] - p[c];
-        for (int r = 0; r < 3; ++r) X[r] = M[r][0] * d[0] + M[r][1] * d[1] + M[r][2] * d[2];
-        double n = quadtorch_geo_norm3(X);
-        if (n < 1e-12) n = 1e-12;
-        double e = 0.0;
-        for (int c = 0; c < 3; ++c) e += (X[c] / n - b[i][c]) * (X[c] / n - b[i][c]);
-        total += e;
-    }}
-    return total;
-}}
-
-/* x = H^-1 g for symmetric positive definite H (Cholesky), as quadtorch.sensors.pose.solve_spd. */
+        helpers = f"""/* x = H^-1 g for symmetric positive definite H (Cholesky), as quadtorch.sensors.pose.solve_spd. */
 static void quadtorch_geo_solve6(double H[6][6], const double g[6], double x[6])
 {{
     double L[6][6] = {{{{0.0}}}}, y[6];
@@ -243,6 +226,26 @@ static const double quadtorch_geo_p_scale[3] = {vec(g.p_scale.detach().double())
 static const double quadtorch_geo_p_offset[3] = {vec(g.p_offset.detach().double())};
 
 static double quadtorch_geo_norm3(const double v[3]) {{ return sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]); }}
+
+/* Bearing errors of the pose (p, M world -> camera) against the bearings b: their sum of squares,
+ * and in *worst (unless a null pointer) the largest (the fit's residual). (C99: no const 2-D arrays.) */
+static double quadtorch_geo_errors(double b[{m}][3], const double p[3], double M[3][3], double *worst)
+{{
+    double total = 0.0;
+    if (worst) *worst = 0.0;
+    for (int i = 0; i < {m}; ++i) {{
+        double d[3], X[3];
+        for (int c = 0; c < 3; ++c) d[c] = quadtorch_geo_points[i][c] - p[c];
+        for (int r = 0; r < 3; ++r) X[r] = M[r][0] * d[0] + M[r][1] * d[1] + M[r][2] * d[2];
+        double nX = quadtorch_geo_norm3(X);
+        if (nX < 1e-12) nX = 1e-12;
+        double e[3] = {{X[0] / nX - b[i][0], X[1] / nX - b[i][1], X[2] / nX - b[i][2]}};
+        double res = quadtorch_geo_norm3(e);
+        total += res * res;
+        if (worst && res > *worst) *worst = res;
+    }}
+    return total;
+}}
 
 {helpers}
 /* Pose (p, R body -> world) of one frame [x0, y0, x1, y1, ...] (normalised image coordinates) and
@@ -323,17 +326,8 @@ static double quadtorch_geo_pose(const float *frame, double p[3], double R[3][3]
             for (int w = 0; w < 3; ++w) acc += M[w][r] * quadtorch_geo_R_cb[w][c];
             R[r][c] = acc;
         }}
-    double worst = 0.0;
-    for (int i = 0; i < {m}; ++i) {{
-        double d[3], X[3];
-        for (int c = 0; c < 3; ++c) d[c] = quadtorch_geo_points[i][c] - p[c];
-        for (int r = 0; r < 3; ++r) X[r] = M[r][0] * d[0] + M[r][1] * d[1] + M[r][2] * d[2];
-        double nX = quadtorch_geo_norm3(X);
-        if (nX < 1e-12) nX = 1e-12;
-        double e[3] = {{X[0] / nX - b[i][0], X[1] / nX - b[i][1], X[2] / nX - b[i][2]}};
-        double res = quadtorch_geo_norm3(e);
-        if (res > worst) worst = res;
-    }}
+    double worst;
+    quadtorch_geo_errors(b, p, M, &worst);
     return worst;
 }}
 

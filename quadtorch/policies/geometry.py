@@ -33,10 +33,15 @@ import torch
 from torch import Tensor, nn
 
 from quadtorch.sensors.camera import world_to_camera
-from quadtorch.sensors.pose import SQUARINGS, pose_from_ground_points, refine_pose, unproject
+from quadtorch.sensors.pose import SQUARINGS, bearing_errors, pose_from_ground_points, refine_pose, unproject
 
 EXTRA_INPUTS = 16
 VELOCITY_MODES = ("difference", "fit")
+# What a layer computed before it had these settings (older configs, checkpoints and exports).
+LEGACY_SETTINGS = {"refine": 0, "velocity": "difference"}
+# Two frames of the history closer than this (normalised units, after the encoder's float32 round
+# trip) are copies: the history's start, filled with the episode's first frame.
+COPY_TOL = 1e-6
 
 
 class FeaturePoseInputs(nn.Module):
@@ -45,7 +50,7 @@ class FeaturePoseInputs(nn.Module):
     def __init__(self, intrinsics: Sequence[float], R_cam_body: Tensor, points: Tensor, n_frames: int, dt: float,
                  encoder_scale: Tensor, encoder_offset: Tensor, encoder_mix: Tensor | None, box_low: Tensor,
                  box_high: Tensor, v_bound: float, max_residual: float, detach: bool, frames_used: int,
-                 refine: int = 0, velocity: str = "difference"):
+                 refine: int = LEGACY_SETTINGS["refine"], velocity: str = LEGACY_SETTINGS["velocity"]):
         super().__init__()
         from quadtorch.errors import ConfigError
         if not 2 <= frames_used <= n_frames:
@@ -62,6 +67,7 @@ class FeaturePoseInputs(nn.Module):
         self.frames_used = int(frames_used)
         self.refine = int(refine)
         self.velocity_fit = velocity == "fit"
+        self.copy_tol = COPY_TOL          # (an attribute: TorchScript reads no module-level floats)
         self.dt = float(dt)
         self.max_residual = float(max_residual)
         self.detach = bool(detach)
@@ -103,9 +109,10 @@ class FeaturePoseInputs(nn.Module):
         for name in ("xi", "alpha", "fx", "fy", "cx", "cy", "width", "height", "n_points", "n_frames", "frames_used",
                      "dt", "max_residual", "detach", "v_bound", "squarings"):
             setattr(layer, name, getattr(m, name))
-        # (a layer exported before these settings: the linear solve and the difference)
-        layer.refine = int(getattr(m, "refine", 0))
-        layer.velocity_fit = bool(getattr(m, "velocity_fit", False))
+        # (a layer exported before these settings: LEGACY_SETTINGS)
+        layer.refine = int(getattr(m, "refine", LEGACY_SETTINGS["refine"]))
+        layer.velocity_fit = bool(getattr(m, "velocity_fit", LEGACY_SETTINGS["velocity"] == "fit"))
+        layer.copy_tol = COPY_TOL
         for name in ("points", "R_cam_body", "raw_mix_t", "enc_scale", "enc_offset", "p_scale", "p_offset"):
             layer.register_buffer(name, getattr(m, name).detach().clone())
         return layer
@@ -121,16 +128,14 @@ class FeaturePoseInputs(nn.Module):
         if self.refine > 0:
             p, R = refine_pose(b, points, p, R, R_cb, self.refine)
         # Residual: observed bearings against the ones the fitted pose predicts.
-        X = world_to_camera(points, p, R, R_cb)                                # [N, k, M, 3]
-        X = X / torch.linalg.vector_norm(X, dim=-1, keepdim=True).clamp(min=1e-12)
-        residual = torch.linalg.vector_norm(X - b, dim=-1).amax(-1)               # [N, k]
+        residual = bearing_errors(world_to_camera(points, p, R, R_cb), b).amax(-1)   # [N, k]
         ok = (residual < self.max_residual).all(-1)
         if self.velocity_fit:
             return p[:, 0], R[:, 0], self.fitted_velocity(frames, p), ok
         v = (p[:, 0] - p[:, 1]) / self.dt
         if k >= 3:
             # Frames repeated at an episode's start (the history holds copies): the first-order difference.
-            same1 = (frames[:, 1] - frames[:, 2]).abs().amax(-1).amax(-1) < 1e-6   # after the encoder's round trip
+            same1 = (frames[:, 1] - frames[:, 2]).abs().amax(-1).amax(-1) < self.copy_tol
             v2 = (3.0 * p[:, 0] - 4.0 * p[:, 1] + p[:, 2]) / (2.0 * self.dt)
             v = torch.where(same1.unsqueeze(-1), v, v2)
         return p[:, 0], R[:, 0], v, ok
@@ -140,7 +145,7 @@ class FeaturePoseInputs(nn.Module):
         distinct frames (``frames [N, k, M, 2]``): at an episode's start the history's oldest
         entries are copies of its first frame and count once; one distinct frame gives 0."""
         k = p.shape[1]
-        moved = (frames[:, :-1] - frames[:, 1:]).abs().amax(-1).amax(-1) >= 1e-6   # after the encoder's round trip
+        moved = (frames[:, :-1] - frames[:, 1:]).abs().amax(-1).amax(-1) >= self.copy_tol
         weights = [torch.ones_like(p[:, 0, 0])]
         for j in range(1, k):                      # (a loop, not cumprod: ONNX has no product scan)
             weights.append(weights[j - 1] * moved[:, j - 1].to(p.dtype))

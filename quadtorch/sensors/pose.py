@@ -97,13 +97,17 @@ def pose_from_ground_points(bearings: Tensor, points: Tensor, R_cam_body: Tensor
     return p, R
 
 
-def bearing_errors(bearings: Tensor, points: Tensor, p: Tensor, M: Tensor) -> Tensor:
+def bearing_errors(X: Tensor, bearings: Tensor) -> Tensor:
     """Per-point error ``[..., M]`` (chord length of unit vectors, about the angle in rad) between
-    the observed bearings ``[..., M, 3]`` and those of the ground points seen from position
-    ``p [..., 3]`` with world-to-camera rotation ``M [..., 3, 3]``."""
-    X = (M.unsqueeze(-3) @ (points - p.unsqueeze(-2)).unsqueeze(-1)).squeeze(-1)          # [..., M, 3]
+    the directions of camera-frame points ``X [..., M, 3]`` and the observed bearings."""
     X = X / torch.linalg.vector_norm(X, dim=-1, keepdim=True).clamp(min=1e-12)
     return torch.linalg.vector_norm(X - bearings, dim=-1)
+
+
+def _to_camera(M: Tensor, points: Tensor, p: Tensor) -> Tensor:
+    """``M (P - p)``: ground points ``[m, 3]`` in the camera frame of world-to-camera ``M [..., 3, 3]``
+    at ``p [..., 3]``: ``[..., m, 3]``."""
+    return (M.unsqueeze(-3) @ (points - p.unsqueeze(-2)).unsqueeze(-1)).squeeze(-1)
 
 
 def solve_spd(H: Tensor, g: Tensor) -> Tensor:
@@ -151,9 +155,9 @@ def refine_pose(bearings: Tensor, points: Tensor, p: Tensor, R: Tensor, R_cam_bo
     M = R_cb @ R.transpose(-1, -2)
     eye = torch.eye(3, dtype=R.dtype, device=R.device)
     damping = 1e-9 * torch.eye(6, dtype=R.dtype, device=R.device)
-    cost = bearing_errors(bearings, points, p, M).square().sum(-1)
+    cost = bearing_errors(_to_camera(M, points, p), bearings).square().sum(-1)
     for _ in range(iterations):
-        X = (M.unsqueeze(-3) @ (points - p.unsqueeze(-2)).unsqueeze(-1)).squeeze(-1)      # [..., m, 3]
+        X = _to_camera(M, points, p)                                                       # [..., m, 3]
         n = torch.linalg.vector_norm(X, dim=-1, keepdim=True).clamp(min=1e-12)
         u = X / n
         P = (eye - u.unsqueeze(-1) * u.unsqueeze(-2)) / n.unsqueeze(-1)                 # d normalize / dX
@@ -164,7 +168,7 @@ def refine_pose(bearings: Tensor, points: Tensor, p: Tensor, R: Tensor, R_cam_bo
         step = -solve_spd(H, (J.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1))
         M_new = exp_so3(step[..., :3]) @ M
         p_new = p + step[..., 3:]
-        cost_new = bearing_errors(bearings, points, p_new, M_new).square().sum(-1)
+        cost_new = bearing_errors(_to_camera(M_new, points, p_new), bearings).square().sum(-1)
         better = cost_new < cost
         M = torch.where(better.unsqueeze(-1).unsqueeze(-1), M_new, M)
         p = torch.where(better.unsqueeze(-1), p_new, p)
