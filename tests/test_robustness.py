@@ -119,6 +119,22 @@ def test_compare_figure_draws_every_policy():
     assert len(fig.axes[0].lines) == 2
 
 
+def test_the_feature_robust_recipe_is_robust_with_its_student_settings():
+    """realism=robust_features: realism=robust's vehicle, wind and gate, the refined layer, and in
+    DAgger dropouts only; a state run is refused by the layer's key."""
+    from quadtorch.training import validate_config
+
+    robust = load_config(["obs=features", "realism=robust"])
+    cfg = load_config(["obs=features", "realism=robust_features"])
+    validate_config(cfg)
+    assert (cfg.task.noise.pixel, cfg.task.noise.dropout, cfg.task.noise.outlier) == (0.0, 0.02, 0.0)
+    assert (cfg.policy.geometry.frames, cfg.policy.geometry.refine, cfg.policy.geometry.velocity) == (5, 3, "fit")
+    for key in ("randomization", "wind", "feature_gate"):
+        assert cfg.task[key] == robust.task[key]
+    with pytest.raises(ConfigError, match="policy.geometry.enabled"):
+        validate_config(load_config(["realism=robust_features"]))
+
+
 def test_a_feature_runs_teacher_trains_on_the_true_state():
     """The teacher labels the student's states from the truth: the run's observation noise is not
     its own (unless teacher.config sets it), the vehicle's perturbations are."""
