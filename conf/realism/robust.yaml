@@ -1,9 +1,10 @@
 # @package _global_
 # Training for robustness (`python train.py realism=robust`, features too): the observation noise,
 # thrust and mass ranges and the constant wind at the middle level of the robustness sweep
-# (conf/eval/default.yaml, sweep), gusts one and a half times it, the other vehicle parameters randomised too, each drawn per step or per episode from the
-# training's seeded generators. A command delay drawn per episode is one more switch
-# (task.randomization.delay=[0.03,0.06], in s; not set here: the state and feature tasks differ).
+# (conf/eval/default.yaml, sweep), gusts one and a half times it, the other vehicle parameters
+# randomised too, each drawn per step or per episode from the training's seeded generators. A
+# command delay drawn per episode is one more switch (task.randomization.delay=[0.03,0.06], in s;
+# not set here: the state and feature tasks differ).
 # Evaluate with `python -m quadtorch.evaluate checkpoint=PATH sweep=true`; docs/results.md compares
 # it with the nominal policy.
 task:

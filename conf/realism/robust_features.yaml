@@ -1,7 +1,7 @@
 # @package _global_
 # Training feature policies for robustness (`python train.py obs=features realism=robust_features`):
-# realism=robust (vehicle randomisation, wind, gusts of 0.15 N for teacher and student, the feature
-# gate) with the student settings the feature recipe measured best against the robustness sweep
+# realism=robust (vehicle randomisation, wind and gusts for teacher and student, the feature gate)
+# with the student settings the feature recipe measured best against the robustness sweep
 # (docs/results.md, robustness, feature policies of session 15): the refined geometric layer, and
 # feature dropouts as the only observation noise of DAgger. Pixel noise and outliers in the
 # student's training cost more nominal return than they add: with the refined layer and the gate,
