@@ -26,6 +26,8 @@ native: auto           # the full model's gradient-free intervals in a C++ kerne
 threads: null          # torch.set_num_threads; null keeps torch's default
 time_limit_s: null     # stop training once its wall time (evaluation excluded) exceeds this
 resume: null           # path of a checkpoint to continue from
+init_policy: null      # BPTT: start from the policy of a run's checkpoint.pt (fine-tuning: optimizer, schedule and
+                       # iterations start anew; the network and observation must match)
 checkpoint_every: 50   # iterations between checkpoints (the last one is always written)
 export: true           # export the trained policy (TorchScript, observation scaling inside)
 export_formats: [pt2, onnx, c]   # with export: also policy.pt2 (torch.export), policy.onnx, policy.h (C); docs/deploy.md

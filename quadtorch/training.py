@@ -106,6 +106,21 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError("distill.episode_steps", f"must be a positive integer or null, got {steps!r}")
     if cfg.resume is not None and not Path(str(cfg.resume)).is_file():
         raise ConfigError("resume", f"no checkpoint at {cfg.resume!r}")
+    init = cfg.get("init_policy")
+    if init is not None:
+        if cfg.algo.name != "bptt":
+            raise ConfigError("init_policy", f"starts a BPTT policy from a BPTT run's checkpoint, not algo={cfg.algo.name}")
+        if not Path(str(init)).is_file():
+            raise ConfigError("init_policy", f"no checkpoint at {str(init)!r}")
+    ws = OmegaConf.select(cfg, "teacher.warm_start")
+    if OmegaConf.select(cfg, "teacher.enabled", default=False) and ws is not None:
+        if not isinstance(ws.get("enabled"), bool):
+            raise ConfigError("teacher.warm_start.enabled", f"must be true or false, got {ws.get('enabled')!r}")
+        v = ws.get("iterations")
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError("teacher.warm_start.iterations", f"must be a positive integer, got {v!r}")
+        if isinstance(ws.get("lr"), bool) or not isinstance(ws.get("lr"), (int, float)) or not ws.lr > 0:
+            raise ConfigError("teacher.warm_start.lr", f"must be a positive number, got {ws.get('lr')!r}")
 
 
 def estimate_memory_bytes(cfg: DictConfig) -> int:
@@ -214,6 +229,21 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
     return t
 
 
+def warm_start_configs(cfg: DictConfig, nominal_dir: Path) -> tuple[DictConfig, DictConfig]:
+    """``teacher.warm_start``: the teacher's two runs, first :func:`teacher_config` on the paper's task
+    (no noise, wind or wider randomisation: :func:`quadtorch.evaluation.robustness.nominal`), then
+    the same on the run's own task from the first one's policy (``init_policy``), for
+    ``teacher.warm_start.iterations`` at ``teacher.warm_start.lr``."""
+    from quadtorch.evaluation.robustness import nominal
+    ws = cfg.teacher.warm_start
+    first = nominal(teacher_config(cfg))
+    second = teacher_config(cfg)
+    second.init_policy = str(nominal_dir / "checkpoint.pt")
+    second.iterations = int(ws.iterations)
+    second.algo.lr = float(ws.lr)
+    return first, second
+
+
 def register_resolvers() -> None:
     """``${run_id:}``: this process's id and a random token (one value per process);
     ``${task_suffix:${task.name}}``: ``_<name>`` in run folder names, nothing for the hover task."""
@@ -290,6 +320,12 @@ def resume_changes(stored: dict, cfg: DictConfig) -> list[str]:
     alter the result (everything but :data:`RESUME_MUTABLE`), as ``key: stored -> given``."""
     old, new = _flatten(stored), _flatten(OmegaConf.to_container(cfg, resolve=True))
     old.setdefault("native", False)     # stored before the C++ full model: those runs ran the torch code
+    old.setdefault("init_policy", None)  # stored before fine-tuning: started from a fresh network
+    if "teacher.enabled" in old and "teacher.enabled" in new and "teacher.warm_start.enabled" not in old:
+        old["teacher.warm_start.enabled"] = False        # stored before the teacher's warm start
+        for key in ("teacher.warm_start.iterations", "teacher.warm_start.lr"):   # (unused when off)
+            if key in new:
+                old[key] = new[key]
     if "policy.geometry.enabled" in old:    # stored before the layer's refine and velocity settings
         from quadtorch.policies.geometry import LEGACY_SETTINGS
         for key, value in LEGACY_SETTINGS.items():
@@ -363,6 +399,9 @@ class Run:
         self.make_task = partial(make_task, cfg)
         self.task = self.make_task(grad=cfg.algo.grad)
         self.policy = build_policy(cfg, self.task)
+        self.pretrain_info: dict[str, Any] = {}
+        if cfg.get("init_policy") is not None and self.resume is None:
+            self._init_policy(str(cfg.init_policy))
         self.evaluator = Evaluator(cfg.eval, self.make_task, compile=bool(cfg.compile))
         self.writer = None
         self.curve: list[dict[str, float]] = []
@@ -373,7 +412,6 @@ class Run:
         self.algo_time = 0.0           # this run's own training loop (the curve's wall time adds the earlier phases)
         self.bar = None
         self._started = time.perf_counter()
-        self.pretrain_info: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ helpers
     def _tb(self):
@@ -427,6 +465,30 @@ class Run:
             "pretrain": self.pretrain_info, "config": OmegaConf.to_container(self.cfg, resolve=True),
         })
 
+    def _init_policy(self, path: str) -> None:
+        """``init_policy``: the network of another BPTT run (same observation and network), then
+        trained on this run's task; the optimizer, schedule and counters start anew."""
+        ckpt = load_checkpoint(path, "init_policy")
+        state = ckpt.get("algorithm", {}).get("policy")
+        if state is None:
+            raise ConfigError("init_policy", f"{path!r} holds no BPTT policy (a PPO run's checkpoint?)")
+        src = ckpt.get("config", {})
+        src_obs = src.get("obs", {}).get("type")
+        if src_obs != self.cfg.obs.type:
+            raise ConfigError("init_policy", f"{path!r} is a policy on {src_obs!r} observations, this run's are "
+                                             f"{self.cfg.obs.type!r}")
+        # the weights only: buffers (the hover command, the pose layer's camera) are this run's task's
+        buffers = {name for name, _ in self.policy.named_buffers()}
+        weights = {k: v for k, v in state.items() if k not in buffers}
+        ours = dict(self.policy.named_parameters())
+        wrong = sorted(set(ours) ^ set(weights)) + sorted(k for k in ours if k in weights and
+                                                          tuple(weights[k].shape) != tuple(ours[k].shape))
+        if wrong:
+            raise ConfigError("init_policy", f"{path!r} has another network than this run's policy.* "
+                                             f"(differs in {', '.join(wrong[:3])})")
+        self.policy.load_state_dict({**self.policy.state_dict(), **weights})
+        self.pretrain_info["init_policy"] = path
+
     def _pretrain(self) -> None:
         from quadtorch.algorithms.pretrain import pretrain_policy
         pc = self.cfg.pretrain
@@ -451,10 +513,22 @@ class Run:
         self._curve_row("init", 0, self.evaluator.run(self.policy))      # the untrained feature policy
         if tc.get("policy") is None:
             t0 = time.perf_counter()
-            try:
-                teacher_summary = Run(teacher_config(self.cfg), self.out / "teacher").train()
-            except Interrupted as e:            # the feature run itself has nothing to resume from yet
-                raise Interrupted(e.signame, None, 0) from None
+            stages = [(teacher_config(self.cfg), self.out / "teacher")]
+            ws = tc.get("warm_start")
+            if ws is not None and ws.enabled:     # first the paper's task, then this run's from there
+                first, second = warm_start_configs(self.cfg, self.out / "teacher_nominal")
+                stages = [(first, self.out / "teacher_nominal"), (second, self.out / "teacher")]
+            for stage_cfg, stage_dir in stages:
+                try:
+                    teacher_summary = Run(stage_cfg, stage_dir).train()
+                except Interrupted as e:        # the feature run itself has nothing to resume from yet
+                    raise Interrupted(e.signame, None, 0) from None
+                if stage_dir.name == "teacher_nominal":
+                    self.env_steps += int(teacher_summary["env_steps"])
+                    self.wall_time += float(teacher_summary["wall_time_s"])
+                    info.update({"teacher_nominal_eval_return": teacher_summary["final_eval_return"],
+                                 "teacher_nominal_env_steps": teacher_summary["env_steps"],
+                                 "teacher_nominal_train_time_s": teacher_summary["wall_time_s"]})
             path = self.out / "teacher" / "policy.pt"
             self.env_steps += int(teacher_summary["env_steps"])
             self.wall_time += float(teacher_summary["wall_time_s"])

@@ -79,6 +79,35 @@ def test_a_checkpoint_from_before_the_native_kernel_resumes_on_the_torch_code_on
     assert resume_changes(stored, load_config(["native=false"])) == []
 
 
+def test_init_policy_starts_from_a_runs_weights_and_this_runs_task(tmp_path, short_run):
+    """Fine-tuning: the network's weights come from the checkpoint, the buffers (the hover command
+    of this vehicle) from this run's task, and nothing else (optimizer, counters) carries over."""
+    ckpt = load_checkpoint(short_run / "checkpoint.pt")
+    src = ckpt["algorithm"]["policy"]
+    src["u_hover"] = src["u_hover"] + 1.0               # a buffer of another task: not carried over
+    save_checkpoint(tmp_path / "source.pt", ckpt)
+    run = Run(_cfg("num_envs=4", "iterations=1", "eval.every=1", "seed=3", "quadrotor=heavy",
+                   f"init_policy={tmp_path / 'source.pt'}"), tmp_path / "ft")
+    for name, p in run.policy.named_parameters():
+        assert torch.equal(p.detach(), src[name]), name
+    fresh = Run(_cfg("num_envs=4", "iterations=1", "seed=3", "quadrotor=heavy"), tmp_path / "fresh")
+    assert torch.equal(run.policy.u_hover, fresh.policy.u_hover)
+    s = run.train()
+    assert s["iterations"] == 1 and s["init_policy"] == str(tmp_path / "source.pt")
+
+
+@pytest.mark.parametrize("override,message", [
+    ("policy.hidden=[16,16]", "another network"), ("obs=features", "'state' observations"),
+    ("algo=ppo", "not algo=ppo"), ("<missing>", "no checkpoint"),
+])
+def test_init_policy_refuses_what_does_not_fit(tmp_path, short_run, override, message):
+    path = tmp_path / "none.pt" if override == "<missing>" else short_run / "checkpoint.pt"
+    extra = [] if override == "<missing>" else override.split()
+    with pytest.raises(ConfigError) as e:
+        Run(_cfg("num_envs=2", "iterations=1", f"init_policy={path}", *extra), tmp_path / "run").train()
+    assert str(e.value).startswith("init_policy:") and message in str(e.value), str(e.value)
+
+
 def test_resume_may_extend_a_run(tmp_path, short_run):
     s = Run(_cfg("num_envs=4", "iterations=3", "eval.every=2", "seed=1", "progress=true",
                  f"resume={short_run / 'checkpoint.pt'}"), tmp_path).train()

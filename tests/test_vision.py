@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from functools import partial
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,6 +14,7 @@ from quadtorch.errors import ConfigError
 from quadtorch.evaluation import Evaluator
 from quadtorch.evaluation.evaluate import settle_times
 from quadtorch.training import Run, teacher_config
+from quadtorch.utils.checkpoint import load_checkpoint
 
 # small, eager, fast (see test_training.FAST)
 FAST = ["compile=false", "progress=false", "eval.video=false", "eval.num_envs=16", "threads=2", "task.sim_dt=0.005",
@@ -46,6 +48,37 @@ def test_teacher_config_is_the_run_on_the_state_with_the_feature_delay():
     assert t.algo.grad == cfg.teacher.config.algo.grad and t.num_envs == cfg.teacher.config.num_envs
     assert t.algo.lr_decay_iterations == t.iterations         # the interpolation follows the teacher's budget
     assert not t.teacher.enabled and not t.pretrain.enabled and t.export
+
+
+def test_the_teachers_warm_start_is_the_papers_task_then_the_runs_own():
+    """teacher.warm_start: the first teacher run is the teacher on the paper's task (no wind, the
+    randomisation of the hover task), the second the teacher on the run's task from its weights."""
+    from quadtorch.training import warm_start_configs
+
+    cfg = load_config(["obs=features", "realism=robust_features"])
+    assert cfg.teacher.warm_start.enabled and not load_config(["obs=features"]).teacher.warm_start.enabled
+    first, second = warm_start_configs(cfg, Path("/runs/x/teacher_nominal"))
+    hover = load_config([])
+    assert first.task.wind.force_std == first.task.wind.gust_std == 0.0
+    assert first.task.randomization == hover.task.randomization and first.get("init_policy") is None
+    t = teacher_config(cfg)
+    assert second.task == t.task and second.policy == t.policy and second.obs == t.obs
+    assert second.init_policy == "/runs/x/teacher_nominal/checkpoint.pt"
+    assert second.iterations == cfg.teacher.warm_start.iterations and second.algo.lr == cfg.teacher.warm_start.lr
+    assert second.algo.lr_decay_iterations == second.iterations        # the cosine follows the fine-tuning
+
+
+def test_a_warm_started_teacher_trains_twice_and_counts_both(tmp_path):
+    s = Run(_cfg("task.wind.gust_std=0.1", "teacher.warm_start.enabled=true", "teacher.warm_start.iterations=2",
+                 "iterations=0"), tmp_path).train()
+    nominal = load_checkpoint(tmp_path / "teacher_nominal" / "checkpoint.pt")
+    teacher = load_checkpoint(tmp_path / "teacher" / "checkpoint.pt")
+    assert nominal["config"]["task"]["wind"]["gust_std"] == 0.0 and nominal["iteration"] == 3
+    assert teacher["config"]["task"]["wind"]["gust_std"] == 0.1 and teacher["iteration"] == 2
+    assert teacher["config"]["init_policy"] == str(tmp_path / "teacher_nominal" / "checkpoint.pt")
+    rows = (tmp_path / "curve.csv").read_text().splitlines()
+    assert int(rows[2].split(",")[2]) == (3 + 2) * 8 * 150 + 8 * 40      # both teacher runs' samples, one round
+    assert "teacher_nominal_eval_return" in s and s["teacher_policy"] == str(tmp_path / "teacher" / "policy.pt")
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,9 @@ task:
     pixel: 0.0
     dropout: 0.02
     outlier: 0.0
+teacher:
+  warm_start:
+    enabled: true           # the teacher learns the paper's task first, then the realism from there
 policy:
   geometry:
     enabled: true           # refuses a state run (the layer reads features)
