@@ -44,7 +44,7 @@ teacher:
                             # it must have been trained with this delay (obs.delay of the features)
   warm_start:               # train the teacher on the paper's task first (<run dir>/teacher_nominal/), then
     enabled: false          # fine-tune it on this run's task (teacher.config plus these); realism runs
-    iterations: 150         # (conf/realism/robust_features.yaml): the robustness at less nominal return
+    iterations: 250         # (conf/realism/robust_features.yaml): the robustness at less nominal return
     lr: 5.0e-3
   config:                   # merged onto this run's config for the teacher's own run
     obs:
