@@ -108,6 +108,20 @@ def test_init_policy_refuses_what_does_not_fit(tmp_path, short_run, override, me
     assert str(e.value).startswith("init_policy:") and message in str(e.value), str(e.value)
 
 
+def test_a_checkpoint_from_before_fine_tuning_resumes_as_started_fresh():
+    """Runs stored before `init_policy` and `teacher.warm_start` started from a fresh network and
+    an unwarmed teacher: unchanged as such, changed if the warm start is turned on."""
+    from omegaconf import OmegaConf
+
+    from quadtorch.training import resume_changes
+
+    stored = OmegaConf.to_container(load_config(["obs=features"]), resolve=True)
+    del stored["init_policy"], stored["teacher"]["warm_start"]
+    assert resume_changes(stored, load_config(["obs=features"])) == []
+    assert resume_changes(stored, load_config(["obs=features", "teacher.warm_start.enabled=true"])) == [
+        "teacher.warm_start.enabled: False -> True"]
+
+
 def test_resume_may_extend_a_run(tmp_path, short_run):
     s = Run(_cfg("num_envs=4", "iterations=3", "eval.every=2", "seed=1", "progress=true",
                  f"resume={short_run / 'checkpoint.pt'}"), tmp_path).train()
