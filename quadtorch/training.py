@@ -41,7 +41,7 @@ ALGORITHMS = ("bptt", "ppo")
 # every boolean of the configuration: text such as `compile=no` must not count as true
 BOOLEAN_KEYS = ("compile", "progress", "export", "task.randomize", "task.check_finite", "task.reward.crash_penalty",
                 "pretrain.enabled", "teacher.enabled", "eval.throw", "eval.long_every_eval", "eval.video",
-                "policy.geometry.enabled", "policy.geometry.detach")
+                "policy.geometry.enabled", "policy.geometry.detach", "teacher.warm_start.enabled")
 NULLABLE_BOOLEAN_KEYS = ("eval.compile", "distill.compile")
 
 
@@ -114,13 +114,11 @@ def validate_config(cfg: DictConfig) -> None:
             raise ConfigError("init_policy", f"no checkpoint at {str(init)!r}")
     ws = OmegaConf.select(cfg, "teacher.warm_start")
     if OmegaConf.select(cfg, "teacher.enabled", default=False) and ws is not None:
-        if not isinstance(ws.get("enabled"), bool):
-            raise ConfigError("teacher.warm_start.enabled", f"must be true or false, got {ws.get('enabled')!r}")
-        v = ws.get("iterations")
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise ConfigError("teacher.warm_start.iterations", f"must be a positive integer, got {v!r}")
-        if isinstance(ws.get("lr"), bool) or not isinstance(ws.get("lr"), (int, float)) or not ws.lr > 0:
-            raise ConfigError("teacher.warm_start.lr", f"must be a positive number, got {ws.get('lr')!r}")
+        # (that they are a boolean and numbers: BOOLEAN_KEYS and check_number_types, above)
+        if not isinstance(ws.iterations, int) or ws.iterations < 1:
+            raise ConfigError("teacher.warm_start.iterations", f"must be a positive integer, got {ws.iterations!r}")
+        if not ws.lr > 0:
+            raise ConfigError("teacher.warm_start.lr", f"must be positive, got {ws.lr!r}")
 
 
 def estimate_memory_bytes(cfg: DictConfig) -> int:
@@ -523,15 +521,13 @@ class Run:
                     teacher_summary = Run(stage_cfg, stage_dir).train()
                 except Interrupted as e:        # the feature run itself has nothing to resume from yet
                     raise Interrupted(e.signame, None, 0) from None
+                self.env_steps += int(teacher_summary["env_steps"])
+                self.wall_time += float(teacher_summary["wall_time_s"])
                 if stage_dir.name == "teacher_nominal":
-                    self.env_steps += int(teacher_summary["env_steps"])
-                    self.wall_time += float(teacher_summary["wall_time_s"])
                     info.update({"teacher_nominal_eval_return": teacher_summary["final_eval_return"],
                                  "teacher_nominal_env_steps": teacher_summary["env_steps"],
                                  "teacher_nominal_train_time_s": teacher_summary["wall_time_s"]})
             path = self.out / "teacher" / "policy.pt"
-            self.env_steps += int(teacher_summary["env_steps"])
-            self.wall_time += float(teacher_summary["wall_time_s"])
             info.update({"teacher_eval_return": teacher_summary["final_eval_return"],
                          "teacher_success_rate_10s": teacher_summary["success_rate_10s"],
                          "teacher_env_steps": teacher_summary["env_steps"],

@@ -158,10 +158,13 @@ def test_obs_specific_defaults():
     ("algo.lr_schedule=linear", "algo.lr_schedule"), ("resume=/nonexistent/ckpt.pt", "resume"),
     ("compile=no", "compile"), ("task.randomize=off", "task.randomize"), ("progress=nope", "progress"),
     ("eval.throw=1", "eval.throw"),
+    ("obs=features teacher.warm_start.enabled=yes", "teacher.warm_start.enabled"),
+    ("obs=features teacher.warm_start.iterations=0", "teacher.warm_start.iterations"),
+    ("obs=features teacher.warm_start.lr=0", "teacher.warm_start.lr"),
 ])
 def test_bad_values_fail_at_start_naming_the_key(tmp_path, override, key):
     with pytest.raises(ConfigError) as e:
-        Run(_cfg(override), tmp_path).train()
+        Run(_cfg(*override.split()), tmp_path).train()
     assert str(e.value).startswith(key), str(e.value)
 
 
