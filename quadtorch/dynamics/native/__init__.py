@@ -7,10 +7,11 @@ torch code: the same equations in the same order, each group of vehicles kept in
 over all integration steps of the interval. Autograd through the full model (``grad=full``),
 CUDA tensors and dtypes other than float32/float64 keep the torch code.
 
-The kernel is built once per machine with the system C++ compiler (``$CXX``, else ``g++``,
-``c++`` or ``clang++``; the one torch.compile uses on a CPU) into
-``$QUADTORCH_CACHE_DIR`` (default ``~/.cache/quadtorch``) and called through the torch custom op
-``quadtorch::full_interval``, which ``torch.compile`` keeps as one opaque call.
+The kernel is built once per machine and torch version with the system C++ compiler (``$CXX``,
+else ``g++``, ``c++`` or ``clang++``; the one torch.compile uses on a CPU) against torch's headers
+into ``$QUADTORCH_CACHE_DIR`` (default ``~/.cache/quadtorch``) and loaded as the CPU kernel of the
+torch custom op ``quadtorch::full_interval`` (C++ from the dispatcher down: a call costs a few µs),
+which ``torch.compile`` keeps as one opaque call.
 
 ``use(mode)`` (the configuration's ``native`` key): ``"auto"`` (default) uses the kernel where it
 builds and falls back to the torch code with a warning where it does not, ``"on"`` raises
@@ -41,14 +42,13 @@ SOURCE = Path(__file__).with_name("full_model.cpp")
 # -ffp-contract=off: no fused multiply-adds, so that the kernel rounds as torch's element-wise ops do;
 # -fno-math-errno / -fno-trapping-math let the vectoriser use sqrt and blends (no value changes)
 FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fopenmp",
-         "-shared", "-fPIC")
+         "-shared", "-fPIC", "-std=c++20")
 # per-vehicle parameter rows and constants, in the order of the enums of full_model.cpp
 VEHICLE_WIDTH, CONSTANT_WIDTH = 22, 45
 # one row of the kernel's state: p, R (row-major), v, omega, motor, acc (the QuadState fields)
 STATE_SHAPES = ((3,), (3, 3), (3,), (3,), (4,), (3,))
 STATE_WIDTH = sum(math.prod(s) for s in STATE_SHAPES)
 
-_Strides = ctypes.c_int64 * 8     # the row stride of each of the kernel's 8 row inputs
 _mode = "auto"
 _lib = None            # the loaded library, False once building failed
 _ready = False         # _lib loaded (a plain flag: what a traced graph may read)
@@ -115,12 +115,24 @@ def cache_dir() -> Path:
     return Path(root) if root else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "quadtorch"
 
 
+def _torch_flags() -> list[str]:
+    """Compile and link flags for torch's headers and libraries (those of the running torch)."""
+    from torch.utils import cpp_extension
+
+    abi = int(getattr(torch._C, "_GLIBCXX_USE_CXX11_ABI", True))
+    libs = cpp_extension.library_paths()
+    return [*(f"-I{p}" for p in cpp_extension.include_paths()), f"-D_GLIBCXX_USE_CXX11_ABI={abi}",
+            *(f"-L{p}" for p in libs), *(f"-Wl,-rpath,{p}" for p in libs), "-lc10", "-ltorch_cpu"]
+
+
 def _build() -> Path:
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError("no C++ compiler found (set CXX, or install g++)")
     source = SOURCE.read_bytes()
-    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), cxx.encode(), _cpu_key().encode()])).hexdigest()
+    flags = [*FLAGS, *_torch_flags()]
+    key = hashlib.sha256(b"\0".join([source, " ".join(flags).encode(), cxx.encode(), _cpu_key().encode(),
+                                      torch.__version__.encode()])).hexdigest()
     out = cache_dir() / f"full_model_{key[:16]}.so"
     if out.exists():
         return out
@@ -128,7 +140,7 @@ def _build() -> Path:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)    # built aside, then moved in: atomic
     os.close(fd)
     try:
-        res = subprocess.run([cxx, *FLAGS, "-o", tmp, str(SOURCE)], capture_output=True, text=True)
+        res = subprocess.run([cxx, *FLAGS, "-o", tmp, str(SOURCE), *_torch_flags()], capture_output=True, text=True)
         if res.returncode != 0:
             raise RuntimeError(f"{cxx} failed to build {SOURCE.name}:\n{res.stderr[-2000:]}")
         os.replace(tmp, out)
@@ -143,14 +155,11 @@ def _library(required: bool = False):
     with _lock:
         if _lib is None:
             try:
-                lib = ctypes.CDLL(str(_build()))
+                path = _build()
+                lib = ctypes.CDLL(str(path))
                 if tuple(lib.quadtorch_layout(i) for i in range(3)) != (VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH):
                     raise RuntimeError("full_model.cpp and its Python binding disagree on the parameter layout")
-                for name in ("quadtorch_interval_f32", "quadtorch_interval_f64"):
-                    fn = getattr(lib, name)
-                    fn.restype = None
-                    fn.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_int64] + \
-                        [ctypes.c_void_p] * 10 + [_Strides, ctypes.c_void_p, ctypes.c_void_p]
+                torch.ops.load_library(str(path))      # registers the op's CPU kernel
                 _lib, _ready = lib, True
             except (OSError, RuntimeError) as err:
                 _lib, _error = False, str(err)
@@ -183,67 +192,16 @@ def prepare() -> bool:
     return _mode != "off" and _library(required=_mode == "on") is not None
 
 
-# The op, registered with torch.library's low-level API (a plain CPU kernel and a fake for
-# tracing): its call costs a fraction of what a ``torch.library.custom_op`` wrapper adds, which at
-# a few vehicles is most of an interval. Without autograd formula: called only where no graph is built.
+# The op's schema and its fake (for tracing) are defined here; its CPU kernel is full_model.cpp's,
+# registered when the library loads. Without autograd formula: called only where no graph is built.
 _LIBRARY = torch.library.Library("quadtorch", "DEF")
 _LIBRARY.define("full_interval(Tensor p, Tensor R, Tensor v, Tensor omega, Tensor motor, Tensor acc, Tensor before, "
                 "Tensor after, Tensor? split, Tensor vehicle, Tensor constants, int n_substeps, bool keep_split) "
                 "-> (Tensor, Tensor)")
-
-
-def _kernel(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_substeps, keep_split):
-    """``n_substeps`` full-model steps of every vehicle; ``before`` until step ``split`` (``None``:
-    all steps), ``after`` from then on. Returns the end state (attitude re-orthonormalised) and the
-    state at the split (empty without ``keep_split``), each ``[N, STATE_WIDTH]`` rows of
-    ``p, R, v, omega, motor, acc``."""
-    n = p.shape[0]
-    _check(n, p.dtype, (p, R, v, omega, motor, acc, before, after, vehicle), constants, split)
-    out = p.new_empty((n, STATE_WIDTH))
-    mid = p.new_empty((n, STATE_WIDTH) if keep_split else (0,))
-    # held in locals: a pointer into a temporary copy would outlive the copy
-    rows = [_compact(t) for t in (p, R, v, omega, motor, acc, before, after)]
-    params = [t.contiguous() for t in (vehicle, constants)]
-    split = None if split is None else split.to(torch.int64).contiguous()
-    strides = _Strides(*(t.stride(0) for t in rows))
-    lib = _lib or _library(required=True)
-    fn = lib.quadtorch_interval_f64 if p.dtype == torch.float64 else lib.quadtorch_interval_f32
-    fn(n, n_substeps, torch.get_num_threads(), params[0].data_ptr(), VEHICLE_WIDTH if vehicle.shape[0] > 1 else 0,
-       params[1].data_ptr(), None if split is None else split.data_ptr(), *(t.data_ptr() for t in rows),
-       strides, out.data_ptr(), mid.data_ptr() if keep_split else None)
-    return out, mid
-
-
-_LIBRARY.impl("full_interval", _kernel, "CPU")
-
-
-_INPUTS = ("p", "R", "v", "omega", "motor", "acc", "before", "after", "vehicle")
-_TAILS = (*STATE_SHAPES, (4,), (4,), (VEHICLE_WIDTH,))
-
-
-def _check(n: int, dtype: torch.dtype, tensors: tuple, constants: Tensor, split: Tensor | None) -> None:
-    """The kernel reads raw memory: a tensor of another shape, dtype or device is refused by name."""
-    for name, t, tail in zip(_INPUTS, tensors, _TAILS):
-        if t.dtype is not dtype or not t.is_cpu or t.shape[1:] != tail or \
-                not (t.shape[0] == n or (name == "vehicle" and t.shape[0] == 1)):
-            _refuse(name, (n, *tail), t, dtype)
-    if constants.dtype is not dtype or not constants.is_cpu or constants.shape != (CONSTANT_WIDTH,):
-        _refuse("constants", (CONSTANT_WIDTH,), constants, dtype)
-    if split is not None and (split.is_floating_point() or not split.is_cpu or split.shape != (n,)):
-        _refuse("split", (n,), split, "an integer dtype")
-
-
-def _refuse(name: str, shape: tuple, t: Tensor, dtype) -> None:
-    raise ValueError(f"quadtorch::full_interval: {name} must be a CPU tensor of shape {shape} and {dtype}, "
-                     f"got {tuple(t.shape)} {t.dtype} on {t.device}")
-
-
-def _compact(t: Tensor) -> Tensor:
-    """``t`` as the kernel reads it: a row per vehicle, compact inside the row (any row stride,
-    0 for a broadcast); a copy only where it is not."""
-    if t.stride(-1) == 1 and (t.dim() < 3 or t.stride(-2) == t.shape[-1]):
-        return t
-    return t.contiguous()
+# ``n_substeps`` full-model steps of every vehicle; ``before`` until step ``split`` (``None``: all
+# steps), ``after`` from then on. Returns the end state (attitude re-orthonormalised) and the state
+# at the split (empty without ``keep_split``), each ``[N, STATE_WIDTH]`` rows of
+# ``p, R, v, omega, motor, acc``. A tensor of another shape, dtype or device is refused by name.
 
 
 @torch.library.register_fake("quadtorch::full_interval")
@@ -253,7 +211,9 @@ def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_su
 
 
 def full_interval_op(*args):
-    """``torch.ops.quadtorch.full_interval``: see :func:`_kernel` (the C++ library loaded first)."""
+    """``torch.ops.quadtorch.full_interval`` (the C++ library loaded first)."""
+    if not _ready:
+        _library(required=True)
     return torch.ops.quadtorch.full_interval(*args)
 
 

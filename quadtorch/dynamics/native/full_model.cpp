@@ -2,7 +2,7 @@
 // vehicles at once, forward only (no autograd): what the surrogate-gradient step and every
 // rollout without gradients need. Same equations, same order of operations as full.py (the tests
 // compare the two); quadtorch/dynamics/native/__init__.py builds this file with the system C++
-// compiler and calls it through a torch custom op.
+// compiler (against torch's headers) and loads it as the torch custom op ``quadtorch::full_interval``.
 //
 // Layout: L vehicles share one SIMD register (GCC vector extensions), a group of L vehicles
 // keeps its whole state in registers over all integration steps of the interval; groups run in
@@ -12,6 +12,15 @@
 // the split state).
 #include <cmath>
 #include <cstdint>
+#include <initializer_list>
+#include <optional>
+#include <string>
+#include <tuple>
+
+#include <ATen/Parallel.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <torch/library.h>
 
 namespace {
 
@@ -135,15 +144,89 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
   }
 }
 
+// The op's CPU kernel: checks, output rows, and one call of ``interval`` (C++ throughout, so that
+// a call costs a few microseconds: at a few vehicles the call is most of an interval).
+void refuse_unless(bool ok, const char *name, std::initializer_list<int64_t> shape, const at::Tensor &t,
+                   const char *dtype) {
+  if (ok) return;
+  std::string want = "(";
+  for (auto d : shape) want += std::to_string(d) + ", ";
+  want = want.substr(0, want.size() - 2) + (shape.size() == 1 ? ",)" : ")");
+  TORCH_CHECK_VALUE(false, "quadtorch::full_interval: ", name, " must be a CPU tensor of shape ", want, " and ", dtype,
+                    ", got ", t.sizes(), " ", t.scalar_type(), " on ", t.device());
+}
+
+// ``t`` as the kernel reads it: a row per vehicle, compact inside the row (any row stride, 0 for
+// a broadcast); a copy only where it is not.
+at::Tensor compact(const at::Tensor &t) {
+  return t.stride(-1) == 1 && (t.dim() < 3 || t.stride(-2) == t.size(-1)) ? t : t.contiguous();
+}
+
+std::tuple<at::Tensor, at::Tensor> full_interval(const at::Tensor &p, const at::Tensor &R, const at::Tensor &v,
+                                                 const at::Tensor &omega, const at::Tensor &motor,
+                                                 const at::Tensor &acc, const at::Tensor &before,
+                                                 const at::Tensor &after, const std::optional<at::Tensor> &split,
+                                                 const at::Tensor &vehicle, const at::Tensor &constants,
+                                                 int64_t n_substeps, bool keep_split) {
+  const int64_t n = p.size(0);
+  const auto dtype = p.scalar_type();
+  const bool f64 = dtype == at::kDouble;
+  const char *dname = f64 ? "torch.float64" : "torch.float32";
+  TORCH_CHECK_VALUE(dtype == at::kFloat || f64, "quadtorch::full_interval: p must be float32 or float64, got ", dtype);
+  const at::Tensor *rows_in[8] = {&p, &R, &v, &omega, &motor, &acc, &before, &after};
+  const char *names[8] = {"p", "R", "v", "omega", "motor", "acc", "before", "after"};
+  const int tails[8] = {3, 3, 3, 3, 4, 3, 4, 4};
+  at::Tensor rows[8];
+  for (int i = 0; i < 8; i++) {
+    const at::Tensor &t = *rows_in[i];
+    const bool matrix = i == 1;
+    const bool ok = t.scalar_type() == dtype && t.is_cpu() && t.dim() == (matrix ? 3 : 2) && t.size(0) == n &&
+                    t.size(1) == tails[i] && (!matrix || t.size(2) == 3);
+    if (matrix) refuse_unless(ok, names[i], {n, 3, 3}, t, dname);
+    else refuse_unless(ok, names[i], {n, tails[i]}, t, dname);
+    rows[i] = compact(t);
+  }
+  refuse_unless(vehicle.scalar_type() == dtype && vehicle.is_cpu() && vehicle.dim() == 2 &&
+                    (vehicle.size(0) == n || vehicle.size(0) == 1) && vehicle.size(1) == NV,
+                "vehicle", {n, NV}, vehicle, dname);
+  refuse_unless(constants.scalar_type() == dtype && constants.is_cpu() && constants.dim() == 1 && constants.size(0) == NC,
+                "constants", {NC}, constants, dname);
+  at::Tensor sp;
+  if (split.has_value()) {
+    const at::Tensor &s = *split;
+    refuse_unless(!s.is_floating_point() && s.is_cpu() && s.dim() == 1 && s.size(0) == n, "split", {n}, s,
+                  "an integer dtype");
+    sp = s.to(at::kLong).contiguous();
+  }
+  const at::Tensor veh = vehicle.contiguous(), cst = constants.contiguous();
+  at::Tensor out = at::empty({n, NS}, p.options());
+  at::Tensor mid = at::empty(keep_split ? at::IntArrayRef{n, NS} : at::IntArrayRef{0}, p.options());
+  int64_t rs[8];
+  for (int i = 0; i < 8; i++) rs[i] = rows[i].stride(0);
+  const int64_t vstride = vehicle.size(0) > 1 ? NV : 0;
+  const int64_t *spp = sp.defined() ? sp.data_ptr<int64_t>() : nullptr;
+  const int threads = at::get_num_threads();
+  if (f64) {
+    const double *d[8];
+    for (int i = 0; i < 8; i++) d[i] = rows[i].data_ptr<double>();
+    interval<double, 4>(n, int(n_substeps), threads, veh.data_ptr<double>(), vstride, cst.data_ptr<double>(), spp,
+                        d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], rs, out.data_ptr<double>(),
+                        keep_split ? mid.data_ptr<double>() : nullptr);
+  } else {
+    const float *d[8];
+    for (int i = 0; i < 8; i++) d[i] = rows[i].data_ptr<float>();
+    interval<float, 8>(n, int(n_substeps), threads, veh.data_ptr<float>(), vstride, cst.data_ptr<float>(), spp,
+                       d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], rs, out.data_ptr<float>(),
+                       keep_split ? mid.data_ptr<float>() : nullptr);
+  }
+  return {out, mid};
+}
+
 }  // namespace
 
-#define QT_ARGS(T) int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride, const T *cst, \
-    const int64_t *split, const T *p, const T *R, const T *v, const T *om, const T *mo, const T *ac, \
-    const T *before, const T *after, const int64_t *rs, T *out, T *mid
-#define QT_PASS N, n_sub, nthreads, veh, vstride, cst, split, p, R, v, om, mo, ac, before, after, rs, out, mid
+// The schema is defined in __init__.py (with the op's fake for tracing); this is its CPU kernel.
+TORCH_LIBRARY_IMPL(quadtorch, CPU, m) { m.impl("full_interval", &full_interval); }
 
 extern "C" {
 int quadtorch_layout(int which) { return which == 0 ? int(NV) : which == 1 ? int(NC) : int(NS); }
-void quadtorch_interval_f64(QT_ARGS(double)) { interval<double, 4>(QT_PASS); }
-void quadtorch_interval_f32(QT_ARGS(float)) { interval<float, 8>(QT_PASS); }
 }
