@@ -16,6 +16,11 @@ The two policy modes measure the machine: where both are run, the table gains ea
 ratio to them (``sim`` and ``rollout`` to ``policy``; the BPTT modes to ``policy_grad``), which
 compares across machines and days better than steps per second do.
 
+``--loop block`` (default) runs ``sim`` and ``rollout`` as one call of ``TaskEnv.rollout`` (all
+steps in one compiled loop, the policy inside: what a gradient-free rollout can cost);
+``--loop step`` calls the step once per policy step, as BPTT, PPO and the evaluator do. The BPTT
+modes always step one by one (the loop has no backward).
+
 Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
 the default config, after warm-up runs that trigger ``torch.compile``; the median of
 ``--repeats`` timed rollouts is reported. Peak memory is, on CUDA, ``max_memory_allocated``
@@ -47,6 +52,7 @@ POLICY_MODES = ("policy", "policy_grad")
 MODES = ("sim", "rollout", *DIFFERENTIABLE_MODES, *POLICY_MODES)
 GRAD = {"sim": "none", "rollout": "none", "policy": "none", "policy_grad": "none",
         **{m: m for m in DIFFERENTIABLE_MODES}}
+BLOCK_MODES = ("sim", "rollout")    # the gradient-free modes, which --loop block runs as one call
 RATIO_TO = {"sim": "policy", "rollout": "policy", **{m: "policy_grad" for m in DIFFERENTIABLE_MODES}}
 
 
@@ -117,12 +123,18 @@ def make_task(envs: int, mode: str, device: torch.device, dtype: torch.dtype, co
     return TaskEnv(task, seed=seed, compile=compile, dynamic=dynamic)
 
 
-def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int):
-    hover = task.u_hover.expand(task.num_envs, 4).contiguous()
+def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int, loop: str = "block"):
+    hover = task.u_hover.expand(task.num_envs, 4).clone()
     params = list(policy.parameters()) if policy is not None else []
 
     def rollout(memory: PeakMemory | None = None) -> None:
         task.reset()
+        if loop == "block" and mode in BLOCK_MODES:     # all steps in one call (TaskEnv.rollout)
+            _, record = task.rollout(steps, policy, None if policy is not None else hover)
+            record.reward.sum(0)
+            if memory is not None:
+                memory.mark()
+            return
         obs = task.observe(task.state)
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
         for _ in range(steps):
@@ -145,12 +157,12 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int)
 
 
 def run_cell(envs: int, mode: str, device: torch.device, dtype: torch.dtype, steps: int, repeats: int,
-             compile: bool, hidden: list[int], dynamic: bool = False) -> dict:
+             compile: bool, hidden: list[int], dynamic: bool = False, loop: str = "block") -> dict:
     task = make_task(envs, mode, device, dtype, compile, dynamic=dynamic)
     policy = None
     if mode != "sim":
         policy = MLPPolicy(task.obs_dim, hidden, task.u_hover).to(device=device, dtype=dtype)
-    rollout = make_rollout(task, policy, mode, steps)
+    rollout = make_rollout(task, policy, mode, steps, loop)
     ctx = torch.no_grad() if mode in ("sim", "rollout", "policy") else torch.enable_grad()
     with ctx:
         t0 = time.perf_counter()
@@ -227,6 +239,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help="compile one kernel for all batch sizes (fewer compilations, same code path)")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    ap.add_argument("--loop", default="block", choices=("block", "step"),
+                    help="sim and rollout: all steps as one call (Stepper.rollout, one compiled loop) or one call "
+                         "per step (Stepper.step, what BPTT, PPO and the evaluator run)")
     ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
                     help="the full model's gradient-free intervals in the C++ kernel (the config key native)")
     args = ap.parse_args(argv)
@@ -246,7 +261,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for n in envs:
         for m in modes:
             try:
-                r = run_cell(n, m, device, dtype, args.steps, args.repeats, args.compile, hidden, args.dynamic)
+                r = run_cell(n, m, device, dtype, args.steps, args.repeats, args.compile, hidden, args.dynamic,
+                             args.loop)
             except (torch.OutOfMemoryError, MemoryError, RuntimeError) as e:  # noqa: PERF203
                 if "memory" not in str(e).lower() and not isinstance(e, (torch.OutOfMemoryError, MemoryError)):
                     raise
@@ -262,7 +278,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
-            json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(), steps=args.steps)
+            json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(), steps=args.steps,
+                            loop=args.loop if r["mode"] in BLOCK_MODES else "step")
                        for r in rows], f, indent=2)
         os.replace(tmp, args.json)
     return rows

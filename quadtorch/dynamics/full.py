@@ -313,11 +313,13 @@ def _native(state: QuadState, before: Tensor, after: Tensor, split: Tensor | Non
     columns = ((P.thrust_coefficient * thrust_scale, 1), (P.drag_coefficient * drag_scale, 3), (P.mass, 1),
                (P.inertia, 3), (P.inertia_inv, 3), (P.motor_time_constant, 1),
                (0.0 if external is None else external, 3), (C.inertia, 3), (C.rate_gains, 3), (C.mass, 1))
-    vehicle = torch.cat([torch.broadcast_to(torch.as_tensor(x, dtype=like.dtype, device=like.device), (n, w))
+    # Python numbers become tensors through new_full, not torch.tensor: a traced torch.tensor is a
+    # constant of the graph, which inductor cannot pass into a while_loop's body (Stepper.rollout)
+    vehicle = torch.cat([torch.broadcast_to(x.to(like.dtype), (n, w)) if isinstance(x, Tensor) else like.new_full((n, w), float(x))
                          for x, w in columns], -1)
     scalars = (C.thrust_coefficient, C.thrust_min, C.thrust_max, P.motor_speed_min, P.motor_speed_max,
                P.rotor_inertia, P.gravity, dt, _SMALL_ANGLE_SQ)
     constants = torch.cat((P.allocation.reshape(16), C.allocation_inv.reshape(16), P.directions,
-                           torch.tensor(scalars, dtype=like.dtype, device=like.device)))
+                           *(like.new_full((1,), float(x)) for x in scalars)))
     end, mid = native.full_interval_op(*state, before, after, split, vehicle, constants, n_substeps, keep_split)
     return QuadState(*native.state_rows(end)), QuadState(*native.state_rows(mid)) if keep_split else None

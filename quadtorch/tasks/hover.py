@@ -678,14 +678,20 @@ class HoverTask:
         init = self.init if init is None else init
         if init not in INIT_MODES:
             raise ConfigError("init", f"must be one of {INIT_MODES}, got {init!r}")
+        noise, obs_rand, wind_rand = self.draw_step(n, init, generator, auto_reset)
+        nxt, obs, reward, terminated, truncated, quad = (self.step_core if core is None else core)(
+            state, action, noise, grad, obs_rand, wind_rand, None if init == self.init else init)
+        return nxt, StepOutput(obs, reward, terminated, truncated, quad)
+
+    def draw_step(self, n: int, init: str, generator: torch.Generator | None, auto_reset: bool = True):
+        """One step's random numbers, in the order :meth:`step` draws them: the reset noise
+        (``None`` without ``auto_reset``), the observation noise and the gusts (each ``None`` when off)."""
         noise = self.draw_noise(n, init, generator) if auto_reset else None
         obs_rand = None if generator is None else self.noise.draw(
             self.obs_mode, n, self.feature_points.shape[0], generator, self.device, self.dtype)
         wind_rand = None if generator is None or not self.wind.gusting else torch.randn(
             n, 3, generator=generator, device=self.device, dtype=self.dtype)
-        nxt, obs, reward, terminated, truncated, quad = (self.step_core if core is None else core)(
-            state, action, noise, grad, obs_rand, wind_rand, None if init == self.init else init)
-        return nxt, StepOutput(obs, reward, terminated, truncated, quad)
+        return noise, obs_rand, wind_rand
 
     def conform_state(self, state: TaskState) -> TaskState:
         """A stored state (a checkpoint's snapshot) on this task's device and dtype, with the

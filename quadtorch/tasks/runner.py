@@ -7,19 +7,31 @@ runs the loop decides the rest:
 
 * :class:`Stepper` -- the task's ``reset`` and ``step`` with their tensor cores wrapped by
   ``torch.compile`` (or not): a trainer, the evaluator, the torchrl env or a benchmark builds one
-  and so owns the compilation and its recompile limit;
+  and so owns the compilation and its recompile limit; its :meth:`~Stepper.rollout` runs many
+  steps without gradients as one call (one compiled loop);
 * :class:`TaskEnv` -- the episodes in flight and their seeded generator around a :class:`Stepper`
   (``env.reset()``, ``env.step(action)``), for code that wants a stateful batch: the torchrl
   adapter, interactive use, tests.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable, NamedTuple
 
 import torch
 from torch import Tensor
+from torch._higher_order_ops.while_loop import while_loop
+from torch.utils._pytree import tree_flatten, tree_unflatten
 
+from quadtorch.errors import NonFiniteError
 from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, copy_state, detach_state, map_state, merge_states
+
+
+class RolloutRecord(NamedTuple):
+    """What :meth:`Stepper.rollout` keeps of every step, ``[T, N]`` each."""
+
+    reward: Tensor        # dt * r_t (+ crash cost), as StepOutput.reward
+    terminated: Tensor    # bool, crashed at that step (the episode restarted)
+    truncated: Tensor     # bool, episode length reached without a crash (the episode restarted)
 
 
 def raise_recompile_limit(limit: int = 256) -> None:
@@ -85,6 +97,7 @@ class Stepper:
             self._sample = torch.compile(task.reset_from_noise, dynamic=dynamic)
         else:
             self._core, self._sample = task.step_core, task.reset_from_noise
+        self._block = None                    # the compiled rollout loop, built at its first call
 
     def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         return self.task.reset(generator, n, init, sample=self._sample)
@@ -93,6 +106,71 @@ class Stepper:
              grad: str | None = None, auto_reset: bool | None = None, init: str | None = None
              ) -> tuple[TaskState, StepOutput]:
         return self.task.step(state, action, generator, grad, auto_reset, init, core=self._core)
+
+    def rollout(self, state: TaskState, steps: int, generator: torch.Generator,
+                policy: Callable[[Tensor], Tensor] | None = None, action: Tensor | None = None
+                ) -> tuple[TaskState, Tensor, RolloutRecord]:
+        """``steps`` policy steps of every environment without gradients, with automatic resets, as
+        one call: ``(state, steps, generator, policy) -> (state', obs', record)``.
+
+        The actions are ``policy(obs)`` (a module or function of the observation ``[N, obs_dim]``) or,
+        without a policy, the constant ``action`` ``[N, 4]``. The random numbers are those of as many
+        calls of :meth:`step` (drawn from ``generator`` in its order before the loop starts), so the
+        values are those of stepping one by one, bit for bit eagerly, to float rounding compiled.
+        Compiled, the steps run as one ``while_loop`` graph, the policy inside, on the CPU with
+        inductor's C++ wrapper: no Python, guard check or buffer bookkeeping of its own per step,
+        which at small batches is most of what a step costs. A non-finite action is found after the
+        loop (no host sync inside it) and refused naming its environments, as :meth:`step` does; its
+        vehicle has crashed and restarted meanwhile, the others are unaffected."""
+        task = self.task
+        n, steps = state.t.shape[0], int(steps)
+        if steps < 1:
+            raise ValueError(f"steps: must be at least 1, got {steps}")
+        if (policy is None) == (action is None):
+            raise ValueError("policy, action: give exactly one")
+        if action is not None and (action.shape != (n, 4) or action.dtype != task.dtype or action.device != task.device):
+            raise ValueError(f"action: expected shape [{n}, 4], {task.dtype} on {task.device}, got "
+                             f"{list(action.shape)} {action.dtype} on {action.device}")
+        draws = [task.draw_step(n, task.init, generator) for _ in range(steps)]
+        draws = tree_unflatten([None if x[0] is None else torch.stack(x) for x in zip(*(tree_flatten(d)[0] for d in draws))],
+                               tree_flatten(draws[0])[1])
+        with torch.no_grad():
+            if self.compiled and self._block is None:
+                options = {"cpp_wrapper": True} if task.device.type == "cpu" else None
+                self._block = torch.compile(self._rollout_block, dynamic=False, options=options)
+            state, obs, record, bad = (self._block or self._rollout_block)(state, draws, policy, action)
+        if task.check_finite and bool(bad.any()):
+            raise NonFiniteError(f"action: NaN or Inf in environments {bad.nonzero().flatten().tolist()[:10]}")
+        return state, obs, record
+
+    def _rollout_block(self, state: TaskState, draws, policy, action):
+        """The loop of :meth:`rollout` (``torch.compile`` traces it whole)."""
+        task = self.task
+        n, steps = state.t.shape[0], next(x for x in tree_flatten(draws)[0] if x is not None).shape[0]
+        obs = task.observe(state)
+        zeros = obs.new_zeros((steps, n))
+        flat, spec = tree_flatten((state, obs))
+        carry = (torch.zeros((), dtype=torch.int64, device=obs.device), zeros, zeros.bool(), zeros.bool(),
+                 torch.zeros(n, dtype=torch.bool, device=obs.device), *flat)
+
+        def cond(i, *_):
+            return i < steps
+
+        def body(i, rewards, terminated, truncated, bad, *flat):
+            state, obs = tree_unflatten(list(flat), spec)
+            u = policy(obs) if policy is not None else action
+            at = i.reshape(1)
+            leaves, tree = tree_flatten(draws)
+            noise, obs_rand, wind_rand = tree_unflatten([None if x is None else x.index_select(0, at)[0] for x in leaves], tree)
+            state, obs, reward, term, trunc, _ = task.step_core(state, u, noise, "none", obs_rand, wind_rand)
+            # a while_loop's body may not return its inputs: the state's unchanged fields are copied
+            out = [x.clone() for x in tree_flatten((state, obs))[0]]
+            return (i + 1, rewards.index_copy(0, at, reward.unsqueeze(0)), terminated.index_copy(0, at, term.unsqueeze(0)),
+                    truncated.index_copy(0, at, trunc.unsqueeze(0)), bad | ~torch.isfinite(u).all(-1), *out)
+
+        out = while_loop(cond, body, carry)
+        state, obs = tree_unflatten(list(out[5:]), spec)
+        return state, obs, RolloutRecord(out[1], out[2], out[3]), out[4]
 
 
 class TaskEnv:
@@ -165,6 +243,13 @@ class TaskEnv:
         """
         self.state, out = self.stepper.step(self.state, action, self.generator, grad, auto_reset=auto_reset)
         return out
+
+    def rollout(self, steps: int, policy: Callable[[Tensor], Tensor] | None = None, action: Tensor | None = None
+                ) -> tuple[Tensor, RolloutRecord]:
+        """``steps`` steps without gradients in one call (:meth:`Stepper.rollout`), from the current
+        state; returns the last observation and the per-step record."""
+        self.state, obs, record = self.stepper.rollout(self.state, steps, self.generator, policy, action)
+        return obs, record
 
     def state_snapshot(self) -> TaskState:
         """A detached copy of the current state (what a checkpoint keeps of the episodes in flight)."""
