@@ -1,13 +1,15 @@
-"""Hover task: reward, termination, truncation, resets, seeding, observations, config errors."""
+"""Hover task: reward, termination, truncation, resets, seeding, observations, config errors, rollouts."""
 from __future__ import annotations
 
 import math
 
 import pytest
 import torch
+from torch.utils._pytree import tree_flatten
 
 from conftest import ds_project_ref, huber_ref, load_group, make_task, reward_rate_ref, rot_z, world_to_camera_ref
 from quadtorch.errors import ConfigError, NonFiniteError
+from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverReward, HoverTask, huber_norm
 from quadtorch.tasks.runner import Stepper, episode_generator
 from quadtorch.utils.rotations import matrix_to_euler_zyx
@@ -705,3 +707,72 @@ def test_rate_limits_are_the_vehicles_and_old_configs_still_load():
     task_cfg["action"] = {"rate_limits": [6.0, 6.0, 4.0]}
     old = HoverTask(task_cfg, quad_cfg, None, 2, delay=0.03)
     assert old.action_high[1:].tolist() == [6.0, 6.0, 4.0]
+
+
+# ---------------------------------------------------------------- rollout: many steps in one call
+def _step_by_step(env, steps: int, policy=None, action=None):
+    """The steps of a rollout one call each: the last observation, the summed rewards and the ended episodes."""
+    reward = torch.zeros(env.num_envs)
+    terminated = truncated = torch.zeros(env.num_envs, dtype=torch.int64)
+    for _ in range(steps):
+        out = env.step(policy(env.task.observe(env.state)) if policy is not None else action)
+        reward = reward + out.reward
+        terminated, truncated = terminated + out.terminated.long(), truncated + out.truncated.long()
+    return out.obs, reward, terminated, truncated
+
+
+@pytest.mark.parametrize("obs, overrides", [
+    ("state", {"noise": {"position": 0.01}}),
+    ("features", {"noise": {"pixel": 1.0, "dropout": 0.1}, "wind": {"force_std": 0.05, "gust_std": 0.05}}),
+])
+def test_rollout_is_stepping_one_by_one(obs, overrides):
+    """Eagerly, a rollout gives the states, observations, rewards and resets of as many single
+    steps from the same generator, bit for bit (noise, gusts and resets included)."""
+    torch.manual_seed(0)
+    a, b = (make_task(num_envs=5, obs=obs, randomize=True, task_overrides=overrides, seed=3) for _ in range(2))
+    for env in (a, b):
+        env.episode_steps = 7                 # several resets inside the rollout
+    policy = MLPPolicy(a.obs_dim, [16], a.u_hover)
+    with torch.no_grad():
+        want_obs, want_reward, want_terminated, want_truncated = _step_by_step(a, 20, policy)
+        got_obs, record = b.rollout(20, policy)
+    assert torch.equal(got_obs, want_obs) and torch.equal(record.reward, want_reward)
+    assert torch.equal(record.terminated, want_terminated) and torch.equal(record.truncated, want_truncated)
+    assert (want_terminated + want_truncated).sum() >= 10
+    for x, y in zip(tree_flatten(a.state)[0], tree_flatten(b.state)[0]):
+        assert (x is None and y is None) or torch.equal(x, y)
+    assert torch.equal(a.generator.get_state(), b.generator.get_state())
+
+
+def test_compiled_rollout_agrees_with_the_eager_one():
+    """Compiled, the loop is one graph (the policy inside); its values are the eager ones to float rounding."""
+    torch.manual_seed(0)
+    eager, compiled = make_task(num_envs=3, grad="none", seed=1), make_task(num_envs=3, grad="none", seed=1, compile=True)
+    for env in (eager, compiled):
+        env.episode_steps = 6
+    policy = MLPPolicy(eager.obs_dim, [16], eager.u_hover)
+    with torch.no_grad():
+        want_obs, want = eager.rollout(15, policy)
+        got_obs, got = compiled.rollout(15, policy)
+    torch.testing.assert_close(got_obs, want_obs, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(got.reward, want.reward, rtol=1e-4, atol=1e-6)
+    assert torch.equal(got.truncated, want.truncated) and torch.equal(want.truncated, torch.full((3,), 2))
+
+
+def test_rollout_refuses_bad_arguments_and_names_a_non_finite_action():
+    env = make_task(num_envs=3, grad="none")
+    hover = env.u_hover.expand(3, 4).clone()
+    with pytest.raises(ValueError, match="steps"):
+        env.rollout(0, action=hover)
+    with pytest.raises(ValueError, match="policy, action"):
+        env.rollout(5)
+    with pytest.raises(ValueError, match="action"):
+        env.rollout(5, action=hover[:2])
+
+    def broken(obs):                          # environment 1 gets NaN actions
+        u = hover.clone()
+        u[1] = float("nan")
+        return u
+    with pytest.raises(NonFiniteError, match=r"environments \[1\]"):
+        env.rollout(4, broken)
+    assert torch.isfinite(env.state.quad.p).all()    # the crashed vehicle restarted, the batch is clean

@@ -27,11 +27,12 @@ from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, copy_state, 
 
 
 class RolloutRecord(NamedTuple):
-    """What :meth:`Stepper.rollout` keeps of every step, ``[T, N]`` each."""
+    """What :meth:`Stepper.rollout` keeps of its steps, ``[N]`` each: sums over the steps (a
+    per-step record would be a ``[T, N]`` buffer rewritten by every step of the compiled loop)."""
 
-    reward: Tensor        # dt * r_t (+ crash cost), as StepOutput.reward
-    terminated: Tensor    # bool, crashed at that step (the episode restarted)
-    truncated: Tensor     # bool, episode length reached without a crash (the episode restarted)
+    reward: Tensor        # the sum of the steps' rewards (StepOutput.reward: dt * r_t + crash cost)
+    terminated: Tensor    # int64, how many episodes crashed (each restarted)
+    truncated: Tensor     # int64, how many reached their length without a crash (each restarted)
 
 
 def raise_recompile_limit(limit: int = 256) -> None:
@@ -148,25 +149,25 @@ class Stepper:
         task = self.task
         n, steps = state.t.shape[0], next(x for x in tree_flatten(draws)[0] if x is not None).shape[0]
         obs = task.observe(state)
-        zeros = obs.new_zeros((steps, n))
+        count = torch.zeros(n, dtype=torch.int64, device=obs.device)
         flat, spec = tree_flatten((state, obs))
-        carry = (torch.zeros((), dtype=torch.int64, device=obs.device), zeros, zeros.bool(), zeros.bool(),
+        carry = (torch.zeros((), dtype=torch.int64, device=obs.device), obs.new_zeros(n), count, count.clone(),
                  torch.zeros(n, dtype=torch.bool, device=obs.device), *flat)
 
         def cond(i, *_):
             return i < steps
 
-        def body(i, rewards, terminated, truncated, bad, *flat):
+        def body(i, reward, terminated, truncated, bad, *flat):
             state, obs = tree_unflatten(list(flat), spec)
             u = policy(obs) if policy is not None else action
-            at = i.reshape(1)
             leaves, tree = tree_flatten(draws)
+            at = i.reshape(1)
             noise, obs_rand, wind_rand = tree_unflatten([None if x is None else x.index_select(0, at)[0] for x in leaves], tree)
-            state, obs, reward, term, trunc, _ = task.step_core(state, u, noise, "none", obs_rand, wind_rand)
+            state, obs, r, term, trunc, _ = task.step_core(state, u, noise, "none", obs_rand, wind_rand)
             # a while_loop's body may not return its inputs: the state's unchanged fields are copied
             out = [x.clone() for x in tree_flatten((state, obs))[0]]
-            return (i + 1, rewards.index_copy(0, at, reward.unsqueeze(0)), terminated.index_copy(0, at, term.unsqueeze(0)),
-                    truncated.index_copy(0, at, trunc.unsqueeze(0)), bad | ~torch.isfinite(u).all(-1), *out)
+            return (i + 1, reward + r, terminated + term.long(), truncated + trunc.long(),
+                    bad | ~torch.isfinite(u).all(-1), *out)
 
         out = while_loop(cond, body, carry)
         state, obs = tree_unflatten(list(out[5:]), spec)
