@@ -90,6 +90,28 @@ def test_compiled_float32_step_matches_eager():
         torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
 
 
+def test_one_call_rollout_on_the_device():
+    """``TaskEnv.rollout`` on the device: eagerly the single steps' values, compiled (one while_loop
+    graph, the policy inside) the eager ones to float rounding."""
+    from quadtorch.policies import MLPPolicy
+
+    torch.manual_seed(0)
+    envs = [make_task(4, grad="none", device=DEVICE, seed=2, compile=c) for c in (False, False, True)]
+    for env in envs:
+        env.episode_steps = 5
+    policy = MLPPolicy(envs[0].obs_dim, [32], envs[0].u_hover).to(DEVICE)
+    with torch.no_grad():
+        reward = torch.zeros(4, device=DEVICE)
+        for _ in range(12):
+            out = envs[0].step(policy(envs[0].task.observe(envs[0].state)))
+            reward = reward + out.reward
+        (eager_obs, eager), (got_obs, got) = envs[1].rollout(12, policy), envs[2].rollout(12, policy)
+    assert torch.equal(eager.reward, reward) and torch.equal(eager_obs, out.obs)
+    torch.testing.assert_close(got.reward, eager.reward, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(got_obs, eager_obs, rtol=1e-4, atol=1e-5)
+    assert torch.equal(got.truncated, eager.truncated) and int(eager.truncated.sum()) >= 4
+
+
 def test_generator_and_state_live_on_the_device():
     task = make_task(4, grad="simple", randomize=True, device=DEVICE)
     task.reset()

@@ -98,6 +98,7 @@ class Stepper:
             self._sample = torch.compile(task.reset_from_noise, dynamic=dynamic)
         else:
             self._core, self._sample = task.step_core, task.reset_from_noise
+        self._dynamic = dynamic
         self._block = None                    # the compiled rollout loop, built at its first call
 
     def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
@@ -138,7 +139,7 @@ class Stepper:
         with torch.no_grad():
             if self.compiled and self._block is None:
                 options = {"cpp_wrapper": True} if task.device.type == "cpu" else None
-                self._block = torch.compile(self._rollout_block, dynamic=False, options=options)
+                self._block = torch.compile(self._rollout_block, dynamic=self._dynamic, options=options)
             state, obs, record, bad = (self._block or self._rollout_block)(state, draws, policy, action)
         if task.check_finite and bool(bad.any()):
             raise NonFiniteError(f"action: NaN or Inf in environments {bad.nonzero().flatten().tolist()[:10]}")
