@@ -129,15 +129,13 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int,
 
     def rollout(memory: PeakMemory | None = None) -> None:
         task.reset()
-        if loop == "block" and mode in BLOCK_MODES:     # all steps in one call (TaskEnv.rollout)
-            _, record = task.rollout(steps, policy, None if policy is not None else hover)
-            record.reward.sum(0)
-            if memory is not None:
-                memory.mark()
-            return
         obs = task.observe(task.state)
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
-        for _ in range(steps):
+        one_by_one = steps
+        if loop == "block" and mode in BLOCK_MODES:     # all steps in one call (TaskEnv.rollout)
+            _, record = task.rollout(steps, policy, None if policy is not None else hover)
+            ret, one_by_one = record.reward, 0
+        for _ in range(one_by_one):
             if mode in POLICY_MODES:           # the network alone, on the same observations
                 ret = ret + policy(obs).sum(-1)
                 continue

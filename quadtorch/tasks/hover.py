@@ -664,10 +664,7 @@ class HoverTask:
         auto_reset = generator is not None if auto_reset is None else bool(auto_reset)
         if generator is None and (auto_reset or self.noise.active(self.obs_mode) or self.wind.gusting):
             raise ValueError("generator: needed for " + ("auto-reset" if auto_reset else "the observation noise or gusts"))
-        if action.shape != (n, 4):
-            raise ValueError(f"action: expected shape [{n}, 4], got {list(action.shape)}")
-        if action.dtype != self.dtype or action.device != self.device:
-            raise ValueError(f"action: expected dtype {self.dtype} on {self.device}, got {action.dtype} on {action.device}")
+        self.check_action(action, n)
         if self.check_finite and not bool(torch.isfinite(action).all()):
             bad = (~torch.isfinite(action)).any(-1).nonzero().flatten().tolist()
             raise NonFiniteError(f"action: NaN or Inf in environments {bad[:10]}")
@@ -682,6 +679,13 @@ class HoverTask:
         nxt, obs, reward, terminated, truncated, quad = (self.step_core if core is None else core)(
             state, action, noise, grad, obs_rand, wind_rand, None if init == self.init else init)
         return nxt, StepOutput(obs, reward, terminated, truncated, quad)
+
+    def check_action(self, action: Tensor, n: int) -> None:
+        """Refuse, naming ``action``, an action batch of another shape than ``[n, 4]``, dtype or device."""
+        if action.shape != (n, 4):
+            raise ValueError(f"action: expected shape [{n}, 4], got {list(action.shape)}")
+        if action.dtype != self.dtype or action.device != self.device:
+            raise ValueError(f"action: expected dtype {self.dtype} on {self.device}, got {action.dtype} on {action.device}")
 
     def draw_step(self, n: int, init: str, generator: torch.Generator | None, auto_reset: bool = True):
         """One step's random numbers, in the order :meth:`step` draws them: the reset noise

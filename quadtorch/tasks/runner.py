@@ -120,8 +120,8 @@ class Stepper:
         calls of :meth:`step` (drawn from ``generator`` in its order before the loop starts), so the
         values are those of stepping one by one, bit for bit eagerly, to float rounding compiled.
         Compiled, the steps run as one ``while_loop`` graph, the policy inside, on the CPU with
-        inductor's C++ wrapper: no Python, guard check or buffer bookkeeping of its own per step,
-        which at small batches is most of what a step costs. A non-finite action is found after the
+        inductor's C++ wrapper: no Python and no guard check per step, which at small batches are
+        most of what a step costs. A non-finite action is found after the
         loop (no host sync inside it) and refused naming its environments, as :meth:`step` does; its
         vehicle has crashed and restarted meanwhile, the others are unaffected."""
         task = self.task
@@ -130,9 +130,8 @@ class Stepper:
             raise ValueError(f"steps: must be at least 1, got {steps}")
         if (policy is None) == (action is None):
             raise ValueError("policy, action: give exactly one")
-        if action is not None and (action.shape != (n, 4) or action.dtype != task.dtype or action.device != task.device):
-            raise ValueError(f"action: expected shape [{n}, 4], {task.dtype} on {task.device}, got "
-                             f"{list(action.shape)} {action.dtype} on {action.device}")
+        if action is not None:
+            task.check_action(action, n)
         draws = [task.draw_step(n, task.init, generator) for _ in range(steps)]
         draws = tree_unflatten([None if x[0] is None else torch.stack(x) for x in zip(*(tree_flatten(d)[0] for d in draws))],
                                tree_flatten(draws[0])[1])
@@ -140,15 +139,16 @@ class Stepper:
             if self.compiled and self._block is None:
                 options = {"cpp_wrapper": True} if task.device.type == "cpu" else None
                 self._block = torch.compile(self._rollout_block, dynamic=self._dynamic, options=options)
-            state, obs, record, bad = (self._block or self._rollout_block)(state, draws, policy, action)
+            state, obs, record, bad = (self._block or self._rollout_block)(state, steps, draws, policy, action)
         if task.check_finite and bool(bad.any()):
             raise NonFiniteError(f"action: NaN or Inf in environments {bad.nonzero().flatten().tolist()[:10]}")
         return state, obs, record
 
-    def _rollout_block(self, state: TaskState, draws, policy, action):
+    def _rollout_block(self, state: TaskState, steps: int, draws, policy, action):
         """The loop of :meth:`rollout` (``torch.compile`` traces it whole)."""
         task = self.task
-        n, steps = state.t.shape[0], next(x for x in tree_flatten(draws)[0] if x is not None).shape[0]
+        n = state.t.shape[0]
+        leaves, tree = tree_flatten(draws)
         obs = task.observe(state)
         count = torch.zeros(n, dtype=torch.int64, device=obs.device)
         flat, spec = tree_flatten((state, obs))
@@ -161,7 +161,6 @@ class Stepper:
         def body(i, reward, terminated, truncated, bad, *flat):
             state, obs = tree_unflatten(list(flat), spec)
             u = policy(obs) if policy is not None else action
-            leaves, tree = tree_flatten(draws)
             at = i.reshape(1)
             noise, obs_rand, wind_rand = tree_unflatten([None if x is None else x.index_select(0, at)[0] for x in leaves], tree)
             state, obs, r, term, trunc, _ = task.step_core(state, u, noise, "none", obs_rand, wind_rand)
@@ -249,7 +248,7 @@ class TaskEnv:
     def rollout(self, steps: int, policy: Callable[[Tensor], Tensor] | None = None, action: Tensor | None = None
                 ) -> tuple[Tensor, RolloutRecord]:
         """``steps`` steps without gradients in one call (:meth:`Stepper.rollout`), from the current
-        state; returns the last observation and the per-step record."""
+        state; returns the last observation and the record (sums over the steps)."""
         self.state, obs, record = self.stepper.rollout(self.state, steps, self.generator, policy, action)
         return obs, record
 

@@ -10,7 +10,7 @@ CUDA tensors and dtypes other than float32/float64 keep the torch code.
 The kernel is built once per machine and torch version with the system C++ compiler (``$CXX``,
 else ``g++``, ``c++`` or ``clang++``; the one torch.compile uses on a CPU) against torch's headers
 into ``$QUADTORCH_CACHE_DIR`` (default ``~/.cache/quadtorch``) and loaded as the CPU kernel of the
-torch custom op ``quadtorch::full_interval`` (C++ from the dispatcher down: a call costs a few µs),
+torch custom op ``quadtorch::full_interval`` (C++ from the dispatcher down, no Python in a call),
 which ``torch.compile`` keeps as one opaque call.
 
 ``use(mode)`` (the configuration's ``native`` key): ``"auto"`` (default) uses the kernel where it

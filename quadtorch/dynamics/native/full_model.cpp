@@ -144,8 +144,8 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
   }
 }
 
-// The op's CPU kernel: checks, output rows, and one call of ``interval`` (C++ throughout, so that
-// a call costs a few microseconds: at a few vehicles the call is most of an interval).
+// The op's CPU kernel: checks, output rows, and one call of ``interval`` (C++ throughout: at a few
+// vehicles the call, not the integration, is most of an interval).
 void refuse_unless(bool ok, const char *name, std::initializer_list<int64_t> shape, const at::Tensor &t,
                    const char *dtype) {
   if (ok) return;
