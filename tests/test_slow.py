@@ -84,6 +84,33 @@ def test_compiled_stepper_equals_eager_and_bptt_compiles_its_step_once():
     torch.testing.assert_close(results[True][1], results[False][1], rtol=1e-3, atol=1e-5)
 
 
+def test_bptt_window_as_one_compiled_loop_trains_as_single_steps():
+    """algo.loop=block, compiled (one while_loop and its backward loop): three iterations of the
+    default BPTT (lagged surrogate, boundary cost, throws in the mix) with windows shorter than the
+    episode (the second and third continue the first's episodes) give the returns and gradients of
+    single eager steps to float rounding, without recompiling after the warm-up."""
+    import torch
+
+    from quadtorch.algorithms.bptt import BPTT
+    from quadtorch.config import make_task
+    from quadtorch.training import build_policy
+
+    torch._dynamo.reset()
+    results = {}
+    for compile_, loop in ((False, "step"), (True, "block")):
+        cfg = load_config([f"compile={str(compile_).lower()}", f"algo.loop={loop}", "num_envs=6", "algo.window=20",
+                           "policy.hidden=[16,16]"])
+        task = make_task(cfg, grad=cfg.algo.grad)
+        torch.manual_seed(0)
+        algo = BPTT(cfg, task, build_policy(cfg, task))
+        algo.warmup()
+        with torch._dynamo.config.patch(error_on_recompile=compile_):
+            stats = [algo.train_iteration(i) for i in range(3)]
+        results[loop] = (torch.tensor([s["train_return"] for s in stats]), torch.tensor([s["grad_norm"] for s in stats]))
+    torch.testing.assert_close(results["block"][0], results["step"][0], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(results["block"][1], results["step"][1], rtol=1e-3, atol=1e-6)
+
+
 def test_inductor_compiled_interval_blocks_give_the_eager_values_and_gradients(params64):
     """The compiled control interval with a per-environment split (blocks of one nested compile
     region, compiled by inductor, forward and backward) gives the eager values and full-model

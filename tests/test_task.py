@@ -11,7 +11,8 @@ from conftest import ds_project_ref, huber_ref, load_group, make_task, reward_ra
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverReward, HoverTask, huber_norm
-from quadtorch.tasks.runner import Stepper, episode_generator
+from quadtorch.tasks.hover import map_state
+from quadtorch.tasks.runner import Stepper, episode_generator, requires_grad_flags, with_requires_grad
 from quadtorch.utils.rotations import matrix_to_euler_zyx
 
 F64 = torch.float64
@@ -757,6 +758,69 @@ def test_compiled_rollout_agrees_with_the_eager_one():
     torch.testing.assert_close(got_obs, want_obs, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(got.reward, want.reward, rtol=1e-4, atol=1e-6)
     assert torch.equal(got.truncated, want.truncated) and torch.equal(want.truncated, torch.full((3,), 2))
+
+
+def _window_case(compile: bool, grad: str = "simple"):
+    torch.manual_seed(0)
+    env = make_task(num_envs=4, grad=grad, randomize=True, seed=2, compile=compile)
+    env.episode_steps = 5                     # resets inside the window: the return stops at each episode's end
+    policy = MLPPolicy(env.obs_dim, [16], env.u_hover)
+    stepper, task = env.stepper, env.task
+    probe = map_state(lambda x: x[:1].detach(), env.state)
+    nxt, _ = task.step(probe, policy(task.observe(probe)), torch.Generator().manual_seed(0), grad, auto_reset=False)
+    start = with_requires_grad(env.state, requires_grad_flags(nxt))
+    cost = lambda p: 0.1 * p.square().sum(-1)
+    return env, policy, stepper, start, cost
+
+
+def _window_grads(policy, ret):
+    (-ret.mean()).backward()
+    grads = [q.grad.clone() for q in policy.parameters()]
+    for q in policy.parameters():
+        q.grad = None
+    return grads
+
+
+@pytest.mark.parametrize("grad", ["simple", pytest.param("full", marks=pytest.mark.slow)])
+def test_window_loop_gives_the_returns_and_gradients_of_single_steps(grad):
+    """The BPTT window's loop (Stepper.window, compiled: one while_loop, its backward another) has
+    the returns and final state of single steps bit for bit when run eagerly, and their policy
+    gradients to rounding (the loop's backward sums the steps' parameter gradients in another order)."""
+    env, policy, stepper, start, cost = _window_case(compile=False, grad=grad)
+    g = env.generator.get_state()
+    want_state, want = stepper.window(start, 8, env.generator, policy, grad, cost)      # eager: single steps
+    want_grads = _window_grads(policy, want)
+    after = env.generator.get_state()
+    env.generator.set_state(g)
+    draws = stepper._draws(4, 8, env.generator)
+    got_state, got, bad = stepper._window_loop(start, 8, draws, policy, grad, cost)     # the loop, uncompiled
+    assert torch.equal(got, want) and not bad.any()
+    assert torch.equal(env.generator.get_state(), after)
+    for x, y in zip(tree_flatten(got_state)[0], tree_flatten(want_state)[0]):
+        assert (x is None and y is None) or torch.equal(x, y)
+    for a, b in zip(_window_grads(policy, got), want_grads):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-12)
+    assert any(b.abs().sum() > 0 for b in want_grads)
+
+
+@pytest.mark.slow
+def test_compiled_window_agrees_with_single_steps():
+    """Compiled (inductor, about a minute here), the window's returns and gradients are those of single steps to rounding."""
+    eager, policy, stepper, start, cost = _window_case(compile=False)
+    compiled, _, cstepper, cstart, _ = _window_case(compile=True)
+    _, want = stepper.window(start, 8, eager.generator, policy, "simple", cost)
+    _, got = cstepper.window(cstart, 8, compiled.generator, policy, "simple", cost)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
+    for a, b in zip(_window_grads(policy, got), _window_grads(policy, want)):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-6)
+
+
+def test_window_refuses_bad_arguments():
+    env, policy, stepper, start, _ = _window_case(compile=False)
+    with pytest.raises(ValueError, match="steps"):
+        stepper.window(start, 0, env.generator, policy, "simple")
+    with pytest.raises(ValueError, match="grad"):
+        stepper.window(start, 3, env.generator, policy, "none")
 
 
 def test_rollout_refuses_bad_arguments_and_names_a_non_finite_action():

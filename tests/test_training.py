@@ -155,7 +155,7 @@ def test_obs_specific_defaults():
     ("num_envs=0", "num_envs"), ("iterations=-3", "iterations"), ("device=tpu", "device"),
     ("dtype=float16", "dtype"), ("policy.hidden=[]", "policy.hidden"), ("algo.grad=none", "algo.grad"),
     ("algo.lr=-1.0", "algo.lr"), ("task.delay=0.0305", "task.delay"), ("quadrotor.mass=-1", "quadrotor.mass"),
-    ("algo.lr_schedule=linear", "algo.lr_schedule"), ("resume=/nonexistent/ckpt.pt", "resume"),
+    ("algo.lr_schedule=linear", "algo.lr_schedule"), ("algo.loop=blocks", "algo.loop"), ("resume=/nonexistent/ckpt.pt", "resume"),
     ("compile=no", "compile"), ("task.randomize=off", "task.randomize"), ("progress=nope", "progress"),
     ("eval.throw=1", "eval.throw"),
     ("obs=features teacher.warm_start.enabled=yes", "teacher.warm_start.enabled"),

@@ -13,4 +13,6 @@ grad_clip: null         # max global gradient norm; null disables clipping
 boundary:               # auxiliary training cost dt * weight * sum relu(1 - d / margin)^2 of the distances d
   weight: 0.0           # to the world box's faces (not in the evaluation return); 0 disables it
   margin: 0.5           # m
+loop: step              # step: one compiled call per policy step | block: the whole window as one compiled
+                        # loop, forward and backward (faster at small batches, longer to compile; docs/benchmarks.md)
 window: null            # BPTT window in policy steps; null = the training episode (task.episode_steps)

@@ -75,6 +75,10 @@ class BPTT:
         self.window = int(a.window) if a.get("window") is not None else task.episode_steps
         if not 1 <= self.window:
             raise ConfigError("algo.window", f"must be a positive number of steps, got {self.window}")
+        # step: one compiled call per policy step | block: the window as one compiled loop (Stepper.window)
+        self.loop = a.get("loop", "step")
+        if self.loop not in ("step", "block"):
+            raise ConfigError("algo.loop", f"must be 'step' or 'block', got {self.loop!r}")
         self.grad_clip = None if a.get("grad_clip") is None else float(a.grad_clip)
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ConfigError("algo.grad_clip", f"must be positive or null, got {self.grad_clip}")
@@ -119,10 +123,15 @@ class BPTT:
             state = self.stepper.reset(self.generator)
         if self.stepper.compiled:
             state = self._like_later_steps(state, grad)
+        steps = self.window if steps is None else steps
+        if self.loop == "block":               # the same steps as one call (one compiled loop)
+            cost = self.boundary_cost if self.boundary_weight > 0 else None
+            self.state, ret = self.stepper.window(state, steps, self.generator, policy, grad, cost)
+            return ret
         obs = task.observe(state)
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
         alive = torch.ones(task.num_envs, dtype=torch.bool, device=task.device)
-        for _ in range(self.window if steps is None else steps):
+        for _ in range(steps):
             state, out = self.stepper.step(state, policy(obs), self.generator, grad)   # auto-reset from ours
             r = out.reward
             if self.boundary_weight > 0:
@@ -148,8 +157,10 @@ class BPTT:
         """Run the compiled step forward and backward once per gradient mode (no parameter update)."""
         rng = self.generator.get_state()
         modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
+        # a block window is compiled for its length: warm up with the whole window (else two steps)
+        steps = self.window if self.loop == "block" else 2
         for mode in modes:
-            ret = self.rollout(steps=2, grad=mode)
+            ret = self.rollout(steps=steps, grad=mode)
             (-ret.mean()).backward()
             self.optimizer.zero_grad(set_to_none=True)
             self.state = None

@@ -18,8 +18,9 @@ compares across machines and days better than steps per second do.
 
 ``--loop block`` (default) runs ``sim`` and ``rollout`` as one call of ``TaskEnv.rollout`` (all
 steps in one compiled loop, the policy inside: what a gradient-free rollout can cost);
-``--loop step`` calls the step once per policy step, as BPTT, PPO and the evaluator do. The BPTT
-modes always step one by one (the loop has no backward).
+and the BPTT modes as one call of ``Stepper.window`` (the window's steps as one compiled loop,
+forward and backward: BPTT's ``algo.loop=block``); ``--loop step`` calls the step once per policy
+step, as BPTT (by default), PPO and the evaluator do.
 
 Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
 the default config, after warm-up runs that trigger ``torch.compile``; the median of
@@ -44,7 +45,8 @@ import torch
 
 from quadtorch.config import compose_task, resolve_device
 from quadtorch.dynamics import native
-from quadtorch.tasks.runner import TaskEnv
+from quadtorch.tasks.hover import map_state
+from quadtorch.tasks.runner import TaskEnv, requires_grad_flags, with_requires_grad
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.policies import MLPPolicy
 
@@ -126,6 +128,12 @@ def make_task(envs: int, mode: str, device: torch.device, dtype: torch.dtype, co
 def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int, loop: str = "block"):
     hover = task.u_hover.expand(task.num_envs, 4).clone()
     params = list(policy.parameters()) if policy is not None else []
+    flags = None
+    if loop == "block" and mode in DIFFERENTIABLE_MODES:   # a window starts with a step output's grad flags
+        probe = map_state(lambda x: x[:1].detach(), task.state)
+        nxt, _ = task.task.step(probe, policy(task.observe(probe)), torch.Generator(device=task.device).manual_seed(0),
+                                mode, auto_reset=False)
+        flags = requires_grad_flags(nxt)
 
     def rollout(memory: PeakMemory | None = None) -> None:
         task.reset()
@@ -135,6 +143,10 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int,
         if loop == "block" and mode in BLOCK_MODES:     # all steps in one call (TaskEnv.rollout)
             _, record = task.rollout(steps, policy, None if policy is not None else hover)
             ret, one_by_one = record.reward, 0
+        elif loop == "block" and mode in DIFFERENTIABLE_MODES:   # the BPTT window in one call (Stepper.window)
+            start = with_requires_grad(task.state, flags)
+            task.state, ret = task.stepper.window(start, steps, task.generator, policy, mode)
+            one_by_one = 0
         for _ in range(one_by_one):
             if mode in POLICY_MODES:           # the network alone, on the same observations
                 ret = ret + policy(obs).sum(-1)
@@ -238,8 +250,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     ap.add_argument("--loop", default="block", choices=("block", "step"),
-                    help="sim and rollout: all steps as one call (Stepper.rollout, one compiled loop) or one call "
-                         "per step (Stepper.step, what BPTT, PPO and the evaluator run)")
+                    help="all steps as one call (sim, rollout: Stepper.rollout; the BPTT modes: Stepper.window, "
+                         "BPTT's algo.loop=block) or one call per step (Stepper.step, what BPTT by default, PPO and "
+                         "the evaluator run)")
     ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
                     help="the full model's gradient-free intervals in the C++ kernel (the config key native)")
     args = ap.parse_args(argv)

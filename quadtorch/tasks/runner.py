@@ -22,6 +22,7 @@ from torch import Tensor
 from torch._higher_order_ops.while_loop import while_loop
 from torch.utils._pytree import tree_flatten, tree_unflatten
 
+from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import NonFiniteError
 from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, copy_state, detach_state, map_state, merge_states
 
@@ -100,6 +101,7 @@ class Stepper:
             self._core, self._sample = task.step_core, task.reset_from_noise
         self._dynamic = dynamic
         self._block = None                    # the compiled rollout loop, built at its first call
+        self._windows: dict = {}              # the compiled BPTT windows, per (grad, cost or not)
 
     def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         return self.task.reset(generator, n, init, sample=self._sample)
@@ -132,9 +134,7 @@ class Stepper:
             raise ValueError("policy, action: give exactly one")
         if action is not None:
             task.check_action(action, n)
-        draws = [task.draw_step(n, task.init, generator) for _ in range(steps)]
-        draws = tree_unflatten([None if x[0] is None else torch.stack(x) for x in zip(*(tree_flatten(d)[0] for d in draws))],
-                               tree_flatten(draws[0])[1])
+        draws = self._draws(n, steps, generator)
         with torch.no_grad():
             if self.compiled and self._block is None:
                 options = {"cpp_wrapper": True} if task.device.type == "cpu" else None
@@ -143,6 +143,89 @@ class Stepper:
         if task.check_finite and bool(bad.any()):
             raise NonFiniteError(f"action: NaN or Inf in environments {bad.nonzero().flatten().tolist()[:10]}")
         return state, obs, record
+
+    def _draws(self, n: int, steps: int, generator: torch.Generator):
+        """``steps`` steps' random numbers, drawn in the order single steps draw them, stacked ``[T, ...]``."""
+        task = self.task
+        draws = [task.draw_step(n, task.init, generator) for _ in range(steps)]
+        return tree_unflatten([None if x[0] is None else torch.stack(x) for x in zip(*(tree_flatten(d)[0] for d in draws))],
+                              tree_flatten(draws[0])[1])
+
+    def window(self, state: TaskState, steps: int, generator: torch.Generator, policy: Callable[[Tensor], Tensor],
+               grad: str, cost: Callable[[Tensor], Tensor] | None = None) -> tuple[TaskState, Tensor]:
+        """A BPTT window: ``steps`` policy steps with gradients of mode ``grad`` and automatic resets;
+        returns the final state and each environment's differentiable return ``[N]``, its rewards
+        (less ``cost(p')`` of each step's new position, when given) until its episode first ends.
+
+        Eager, the steps are single :meth:`step` calls. Compiled, they run as one call: a
+        ``while_loop`` whose backward is another loop (torch's ``while_loop`` autograd keeps each
+        step's carry and recomputes the step's graph in the backward), the policy inside both,
+        the random numbers drawn before the loop as :meth:`rollout` draws them. Pass ``state`` with
+        the ``requires_grad`` flags a step's output has (:func:`with_requires_grad`): the loop's
+        carries keep one layout. A non-finite action is refused after the loop, naming its environments."""
+        task = self.task
+        n, steps = state.t.shape[0], int(steps)
+        if steps < 1:
+            raise ValueError(f"steps: must be at least 1, got {steps}")
+        if grad not in DIFFERENTIABLE_MODES:
+            raise ValueError(f"grad: a window needs simulator gradients, one of {DIFFERENTIABLE_MODES}, got {grad!r}")
+        if not self.compiled:
+            obs = task.observe(state)
+            ret = obs.new_zeros(n)
+            alive = torch.ones(n, dtype=torch.bool, device=obs.device)
+            for _ in range(steps):
+                state, out = self.step(state, policy(obs), generator, grad)
+                r = out.reward if cost is None else out.reward - cost(out.next_quad.p)
+                ret = ret + torch.where(alive, r, torch.zeros_like(r))
+                alive = alive & ~(out.terminated | out.truncated)
+                obs = out.obs
+            return state, ret
+        draws = self._draws(n, steps, generator)
+        # one memory layout for every start (a fresh state or the last window's, whose empty fields,
+        # such as the hover task's reference [N, 0], come back with other strides): the compiled
+        # loop guards on strides
+        state = map_state(lambda x: x.contiguous() if x.numel() else x.new_empty(x.shape), state)
+        key = (grad, cost is not None)
+        if key not in self._windows:
+            self._windows[key] = torch.compile(self._window_loop, dynamic=self._dynamic)
+        # the loop's count is a data-dependent size of the stored carries, which inductor compiles
+        # only with scalar outputs captured
+        with torch._dynamo.config.patch(capture_scalar_outputs=True):
+            state, ret, bad = self._windows[key](state, steps, draws, policy, grad, cost)
+        if task.check_finite and bool(bad.any()):
+            raise NonFiniteError(f"action: NaN or Inf in environments {bad.nonzero().flatten().tolist()[:10]}")
+        return state, ret
+
+    def _window_loop(self, state: TaskState, steps: int, draws, policy, grad: str, cost):
+        """The loop of :meth:`window` (``torch.compile`` traces it whole)."""
+        task = self.task
+        n = state.t.shape[0]
+        leaves, tree = tree_flatten(draws)
+        obs = task.observe(state)
+        flat, spec = tree_flatten((state, obs))
+        # the return carries gradient from its first step: a carry whose start needs no gradient gets none
+        carry = (torch.zeros((), dtype=torch.int64, device=obs.device), obs.new_zeros(n).requires_grad_(),
+                 torch.ones(n, dtype=torch.bool, device=obs.device), torch.zeros(n, dtype=torch.bool, device=obs.device),
+                 *flat)
+
+        def cond(i, *_):
+            return i < steps
+
+        def body(i, ret, alive, bad, *flat):
+            state, obs = tree_unflatten(list(flat), spec)
+            u = policy(obs)
+            at = i.reshape(1)
+            noise, obs_rand, wind_rand = tree_unflatten([None if x is None else x.index_select(0, at)[0] for x in leaves], tree)
+            state, obs, r, term, trunc, quad = task.step_core(state, u, noise, grad, obs_rand, wind_rand)
+            if cost is not None:
+                r = r - cost(quad.p)
+            out = [x.clone() for x in tree_flatten((state, obs))[0]]
+            return (i + 1, ret + torch.where(alive, r, torch.zeros_like(r)), alive & ~(term | trunc),
+                    bad | ~torch.isfinite(u).all(-1), *out)
+
+        out = while_loop(cond, body, carry)
+        state, _ = tree_unflatten(list(out[4:]), spec)
+        return state, out[1], out[3]
 
     def _rollout_block(self, state: TaskState, steps: int, draws, policy, action):
         """The loop of :meth:`rollout` (``torch.compile`` traces it whole)."""
