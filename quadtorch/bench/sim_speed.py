@@ -18,9 +18,9 @@ compares across machines and days better than steps per second do.
 
 ``--loop block`` (default) runs ``sim`` and ``rollout`` as one call of ``TaskEnv.rollout`` (all
 steps in one compiled loop, the policy inside: what a gradient-free rollout can cost);
-and the BPTT modes as one call of ``Stepper.window`` (the window's steps as one compiled loop,
-forward and backward: BPTT's ``algo.loop=block``); ``--loop step`` calls the step once per policy
-step, as BPTT (by default), PPO and the evaluator do.
+``--loop step`` calls the step once per policy step, as PPO and the evaluator do. ``--bptt-loop``
+is the BPTT modes' choice, BPTT's ``algo.loop``: ``step`` (default, one call per step) or
+``block`` (the window as one call of ``Stepper.window``, one compiled loop forward and backward).
 
 Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
 the default config, after warm-up runs that trigger ``torch.compile``; the median of
@@ -250,9 +250,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     ap.add_argument("--loop", default="block", choices=("block", "step"),
-                    help="all steps as one call (sim, rollout: Stepper.rollout; the BPTT modes: Stepper.window, "
-                         "BPTT's algo.loop=block) or one call per step (Stepper.step, what BPTT by default, PPO and "
-                         "the evaluator run)")
+                    help="sim and rollout: all steps as one call (Stepper.rollout, one compiled loop) or one call "
+                         "per step (Stepper.step, what PPO and the evaluator run)")
+    ap.add_argument("--bptt-loop", default="step", choices=("block", "step"),
+                    help="the BPTT modes: one call per step (BPTT's default) or the window as one call "
+                         "(Stepper.window, BPTT's algo.loop=block)")
     ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
                     help="the full model's gradient-free intervals in the C++ kernel (the config key native)")
     args = ap.parse_args(argv)
@@ -269,11 +271,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     hidden = [int(x) for x in args.hidden.split(",") if x]
     machine = machine_description(device)
     rows = []
+
+    def cell_loop(mode: str) -> str:
+        return args.loop if mode in BLOCK_MODES else args.bptt_loop if mode in DIFFERENTIABLE_MODES else "step"
+
     for n in envs:
         for m in modes:
             try:
                 r = run_cell(n, m, device, dtype, args.steps, args.repeats, args.compile, hidden, args.dynamic,
-                             args.loop)
+                             cell_loop(m))
             except (torch.OutOfMemoryError, MemoryError, RuntimeError) as e:  # noqa: PERF203
                 if "memory" not in str(e).lower() and not isinstance(e, (torch.OutOfMemoryError, MemoryError)):
                     raise
@@ -290,7 +296,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
             json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(), steps=args.steps,
-                            loop=args.loop if r["mode"] in BLOCK_MODES else "step")
+                            loop=cell_loop(r["mode"]))
                        for r in rows], f, indent=2)
         os.replace(tmp, args.json)
     return rows
