@@ -82,6 +82,40 @@ def test_rows_of_any_stride_are_read_in_place():
         _close(runs[0][1], runs[1][1], torch.float64)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("lengths", [(10, 10), (3, 17), (19, 1)])
+def test_two_segments_in_one_call_are_two_calls_bit_for_bit(dtype, lengths):
+    """A fixed delay's two command segments run as one kernel call (the attitude re-orthonormalised
+    at the change as at the end of a call): the values of one call per segment, bit for bit,
+    the state at the change included (what the surrogate backward keeps)."""
+    from quadtorch.dynamics.full import full_interval_segments
+
+    _, Ps, s, before, after, _, ts, ds, ext = _case(dtype)
+    commands = torch.stack((before, after), 1)
+    with native.using("on"):
+        end, (start, mid) = full_interval_segments(s, commands, lengths, ts, ds, Ps, 0.001, ext)
+        first = full_interval(s, before, lengths[0], ts, ds, Ps, 0.001, ext)
+        want = full_interval(first, after, lengths[1], ts, ds, Ps, 0.001, ext)
+    assert start is s
+    for x, y, z, w in zip(end, want, mid, first):
+        assert torch.equal(x, y) and torch.equal(z, w)
+    with native.using("off"):                 # the torch code: one call per segment, the same to rounding
+        end_t, _ = full_interval_segments(s, commands, lengths, ts, ds, Ps, 0.001, ext)
+    _close(end, end_t, dtype)
+
+
+def test_the_op_refuses_a_common_split_outside_the_interval():
+    P, _, s, before, after, split, ts, ds, _ = _case(torch.float32, n=5)
+    vehicle, constants = torch.zeros(5, native.VEHICLE_WIDTH), torch.zeros(native.CONSTANT_WIDTH)
+    args = [*s, before, after, None, vehicle, constants, 20, True]
+    native.full_interval_op(*args, 10, True)
+    for at, renorm in ((21, False), (0, True), (20, True), (-1, True)):
+        with pytest.raises(ValueError, match="split_at|renorm_at_split"):
+            native.full_interval_op(*args, at, renorm)
+    with pytest.raises(ValueError, match="split_at"):    # a common split and rows of splits: one or the other
+        native.full_interval_op(*s, before, after, split, vehicle, constants, 20, True, 10, False)
+
+
 def test_the_op_refuses_inputs_of_another_shape_or_dtype_by_name():
     P, _, s, before, after, split, ts, ds, _ = _case(torch.float32, n=5)
     vehicle, constants = torch.zeros(5, native.VEHICLE_WIDTH), torch.zeros(native.CONSTANT_WIDTH)

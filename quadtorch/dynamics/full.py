@@ -275,6 +275,25 @@ def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_sca
     return _pack(x[:1] + (_reorthonormalize(x[1]),) + x[2:])
 
 
+def full_interval_segments(state: QuadState, commands: Tensor, substeps: tuple[int, ...], thrust_scale: Tensor,
+                           drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None = None
+                           ) -> tuple[QuadState, list[QuadState]]:
+    """A control interval of consecutive segments: ``substeps[k]`` steps under ``commands[:, k]``
+    ``[N, K, 4]``, each a :func:`full_interval` (re-orthonormalised at its end). Returns the end
+    state and the state at the start of every segment. Two segments (a fixed command delay) run
+    in the kernel as one call of the same values, bit for bit, where it runs."""
+    if len(substeps) == 2 and substeps[0] > 0 and substeps[1] > 0 and \
+            native.applicable(*state, commands, thrust_scale, drag_scale):
+        end, mid = _native(state, commands[:, 0], commands[:, 1], None, sum(substeps), thrust_scale, drag_scale, P,
+                           dt, external, True, split_at=substeps[0])
+        return end, [state, mid]
+    starts = []
+    for k, n in enumerate(substeps):
+        starts.append(state)
+        state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, P, dt, external)
+    return state, starts
+
+
 def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: Tensor, n_substeps: int,
                         thrust_scale: Tensor, drag_scale: Tensor, P: QuadrotorParams, dt: float,
                         external: Tensor | None = None, keep_split: bool = True
@@ -306,8 +325,10 @@ def _tree_where(mask: Tensor, a, b):
 
 def _native(state: QuadState, before: Tensor, after: Tensor, split: Tensor | None, n_substeps: int,
             thrust_scale: Tensor, drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None,
-            keep_split: bool) -> tuple[QuadState, QuadState | None]:
-    """The interval in the C++ kernel (:mod:`quadtorch.dynamics.native`): no autograd graph."""
+            keep_split: bool, split_at: int | None = None) -> tuple[QuadState, QuadState | None]:
+    """The interval in the C++ kernel (:mod:`quadtorch.dynamics.native`): no autograd graph.
+    ``split_at``: the step where every vehicle changes from ``before`` to ``after``, the attitude
+    re-orthonormalised there (two consecutive intervals in one call)."""
     n, like = state.p.shape[0], state.p
     C = P if P.controller is None else P.controller
     columns = ((P.thrust_coefficient * thrust_scale, 1), (P.drag_coefficient * drag_scale, 3), (P.mass, 1),
@@ -321,5 +342,6 @@ def _native(state: QuadState, before: Tensor, after: Tensor, split: Tensor | Non
                P.rotor_inertia, P.gravity, dt, _SMALL_ANGLE_SQ)
     constants = torch.cat((P.allocation.reshape(16), C.allocation_inv.reshape(16), P.directions,
                            *(like.new_full((1,), float(x)) for x in scalars)))
-    end, mid = native.full_interval_op(*state, before, after, split, vehicle, constants, n_substeps, keep_split)
+    end, mid = native.full_interval_op(*state, before, after, split, vehicle, constants, n_substeps, keep_split,
+                                       -1 if split_at is None else split_at, split_at is not None)
     return QuadState(*native.state_rows(end)), QuadState(*native.state_rows(mid)) if keep_split else None

@@ -8,7 +8,7 @@ from torch import Tensor
 
 from quadtorch.dynamics import native
 from quadtorch.dynamics.delay import DelaySchedule
-from quadtorch.dynamics.full import QuadState, full_interval, full_interval_split
+from quadtorch.dynamics.full import QuadState, full_interval_segments, full_interval_split
 from quadtorch.dynamics.lagged import LagCoefficients
 from quadtorch.dynamics.params import QuadrotorParams
 from quadtorch.dynamics.surrogate import surrogate_step
@@ -72,10 +72,8 @@ class QuadrotorDynamics:
         if split is not None:
             return full_interval_split(state, commands[:, 0], commands[:, 1], split, self.substeps, thrust_scale,
                                        drag_scale, P, self.schedule.sim_dt, external, keep_split=False)[0]
-        for k, n in enumerate(self.schedule.substeps):
-            state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, P, self.schedule.sim_dt,
-                                  external)
-        return state
+        return full_interval_segments(state, commands, self.schedule.substeps, thrust_scale, drag_scale, P,
+                                      self.schedule.sim_dt, external)[0]
 
 
 def split_commands(history: Tensor, delay_steps: Tensor, substeps: int) -> tuple[Tensor, Tensor]:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from quadtorch.dynamics.full import QuadState, full_interval, full_interval_split
+from quadtorch.dynamics.full import QuadState, full_interval_segments, full_interval_split
 from quadtorch.dynamics.lagged import (LagCoefficients, lagged_step_vjp, thrust_and_alpha, thrust_and_alpha_vjp,
                                        thrust_and_alpha_vjp_inverse)
 from quadtorch.dynamics.params import QuadrotorParams
@@ -57,12 +57,10 @@ class SurrogateStep(torch.autograd.Function):
         sim = params if sim_params is None else sim_params
         saved = []
         if split is None:
-            for k, n in enumerate(substeps):
-                saved.append(state.R)
-                if lags is not None:
-                    saved.append(state.omega)
-                    saved.append(state.motor)
-                state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, sim, sim_dt, external)
+            state, starts = full_interval_segments(state, commands, substeps, thrust_scale, drag_scale, sim, sim_dt,
+                                                   external)
+            for sub in starts:
+                saved += [sub.R] if lags is None else [sub.R, sub.omega, sub.motor]
             ctx.durations = tuple(n * sim_dt for n in substeps)
         else:
             n = sum(substeps)

@@ -196,16 +196,19 @@ def prepare() -> bool:
 # registered when the library loads. Without autograd formula: called only where no graph is built.
 _LIBRARY = torch.library.Library("quadtorch", "DEF")
 _LIBRARY.define("full_interval(Tensor p, Tensor R, Tensor v, Tensor omega, Tensor motor, Tensor acc, Tensor before, "
-                "Tensor after, Tensor? split, Tensor vehicle, Tensor constants, int n_substeps, bool keep_split) "
-                "-> (Tensor, Tensor)")
-# ``n_substeps`` full-model steps of every vehicle; ``before`` until step ``split`` (``None``: all
-# steps), ``after`` from then on. Returns the end state (attitude re-orthonormalised) and the state
-# at the split (empty without ``keep_split``), each ``[N, STATE_WIDTH]`` rows of
-# ``p, R, v, omega, motor, acc``. A tensor of another shape, dtype or device is refused by name.
+                "Tensor after, Tensor? split, Tensor vehicle, Tensor constants, int n_substeps, bool keep_split, "
+                "int split_at=-1, bool renorm_at_split=False) -> (Tensor, Tensor)")
+# ``n_substeps`` full-model steps of every vehicle; ``before`` until step ``split`` ``[N]`` (each
+# vehicle's own) or ``split_at`` (every vehicle's; neither: all steps), ``after`` from then on.
+# Returns the end state (attitude re-orthonormalised) and the state at the split (empty without
+# ``keep_split``), each ``[N, STATE_WIDTH]`` rows of ``p, R, v, omega, motor, acc``. With
+# ``renorm_at_split`` the attitude is re-orthonormalised at ``split_at`` too: the values of two
+# calls, one per command. A tensor of another shape, dtype or device is refused by name.
 
 
 @torch.library.register_fake("quadtorch::full_interval")
-def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_substeps, keep_split):
+def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_substeps, keep_split, split_at=-1,
+      renorm_at_split=False):
     n = p.shape[0]
     return p.new_empty((n, STATE_WIDTH)), p.new_empty((n, STATE_WIDTH) if keep_split else (0,))
 

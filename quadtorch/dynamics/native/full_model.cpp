@@ -31,10 +31,24 @@ enum { OP = 0, OR = 3, OV = 12, OW = 15, OM = 18, OA = 22, NS = 25 };
 // The vehicle-independent constants (``constants`` [NC]).
 enum { A = 0, AINV = 16, DIRS = 32, KF0 = 36, FMIN, FMAX, WMIN, WMAX, JROT, GRAV, DT, SMALL, NC };
 
+// One Newton step of the polar decomposition, 1.5 R - 0.5 R (R^T R): R re-orthonormalised.
+template <typename T, typename V>
+void polar_step(const V r[9], V o[9]) {
+  V rtr[9];
+  for (int i = 0; i < 3; i++)
+    for (int j = 0; j < 3; j++) rtr[3 * i + j] = r[j] * r[i] + r[3 + j] * r[3 + i] + r[6 + j] * r[6 + i];
+  for (int i = 0; i < 3; i++)
+    for (int j = 0; j < 3; j++)
+      o[3 * i + j] = T(1.5) * r[3 * i + j] - T(0.5) * (rtr[j] * r[3 * i] + rtr[3 + j] * r[3 * i + 1] + rtr[6 + j] * r[3 * i + 2]);
+}
+
+// ``split_at`` (>= 0, with no ``split`` rows): the step where every vehicle's command changes;
+// ``renorm``: the attitude is re-orthonormalised there too, so that the call gives what two
+// calls give, one per command (each re-orthonormalising at its end), bit for bit.
 template <typename T, int L>
 void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride, const T *cst,
-              const int64_t *split, const T *p, const T *R, const T *v, const T *om, const T *mo, const T *ac,
-              const T *before, const T *after, const int64_t *rs, T *out, T *mid) {
+              const int64_t *split, int64_t split_at, bool renorm, const T *p, const T *R, const T *v, const T *om,
+              const T *mo, const T *ac, const T *before, const T *after, const int64_t *rs, T *out, T *mid) {
   typedef T V __attribute__((vector_size(sizeof(T) * L)));
   const int64_t groups = (N + L - 1) / L;
   // threads only where the work outweighs OpenMP's fork/join (small batches run on one thread)
@@ -51,12 +65,17 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
       for (int k = 0; k < 9; k++) r[k][l] = R[rs[1] * i + k];
       for (int k = 0; k < 4; k++) { m[k][l] = mo[rs[4] * i + k]; c0[k][l] = before[rs[6] * i + k]; c1[k][l] = after[rs[7] * i + k]; }
       for (int k = 0; k < NV; k++) q[k][l] = veh[i * vstride + k];
-      sp[l] = split ? T(split[i]) : T(n_sub);
+      sp[l] = split ? T(split[i]) : T(split_at >= 0 ? split_at : n_sub);
     }
     V decay;   // exp(-dt / tau), rounded once from double as full.py does for a float tau
     for (int l = 0; l < L; l++) decay[l] = T(std::exp(-double(cst[DT]) / double(q[TAU][l])));
     const T dt = cst[DT], fmin = cst[FMIN], fmax = cst[FMAX], kf = cst[KF0], wmin = cst[WMIN], wmax = cst[WMAX];
     for (int s = 0; s < n_sub; s++) {
+      if (renorm && s == split_at) {   // the end of the first command's steps
+        V rn[9];
+        polar_step<T>(r, rn);
+        for (int k = 0; k < 9; k++) r[k] = rn[k];
+      }
       if (mid)   // the state at the split, where the surrogate backward needs it
         for (int l = 0; l < nl; l++)
           if (sp[l] == T(s)) {
@@ -127,15 +146,10 @@ void interval(int64_t N, int n_sub, int nthreads, const T *veh, int64_t vstride,
         m[k] = mk < wmin ? wmin : (mk > wmax ? wmax : mk);
       }
     }
-    // one Newton step of the polar decomposition at the end of the interval: 1.5 R - 0.5 R (R^T R)
-    V rtr[9];
-    for (int i = 0; i < 3; i++)
-      for (int j = 0; j < 3; j++) rtr[3 * i + j] = r[j] * r[i] + r[3 + j] * r[3 + i] + r[6 + j] * r[6 + i];
-    for (int i = 0; i < 3; i++)
-      for (int j = 0; j < 3; j++) {
-        const V o = T(1.5) * r[3 * i + j] - T(0.5) * (rtr[j] * r[3 * i] + rtr[3 + j] * r[3 * i + 1] + rtr[6 + j] * r[3 * i + 2]);
-        for (int l = 0; l < nl; l++) out[NS * (i0 + l) + OR + 3 * i + j] = o[l];
-      }
+    V rn[9];   // re-orthonormalised at the end of the interval
+    polar_step<T>(r, rn);
+    for (int k = 0; k < 9; k++)
+      for (int l = 0; l < nl; l++) out[NS * (i0 + l) + OR + k] = rn[k][l];
     for (int l = 0; l < nl; l++) {
       T *o = out + NS * (i0 + l);
       for (int k = 0; k < 3; k++) { o[OP + k] = x[k][l]; o[OV + k] = u[k][l]; o[OW + k] = w[k][l]; o[OA + k] = a[k][l]; }
@@ -167,7 +181,8 @@ std::tuple<at::Tensor, at::Tensor> full_interval(const at::Tensor &p, const at::
                                                  const at::Tensor &acc, const at::Tensor &before,
                                                  const at::Tensor &after, const std::optional<at::Tensor> &split,
                                                  const at::Tensor &vehicle, const at::Tensor &constants,
-                                                 int64_t n_substeps, bool keep_split) {
+                                                 int64_t n_substeps, bool keep_split, int64_t split_at,
+                                                 bool renorm_at_split) {
   const int64_t n = p.size(0);
   const auto dtype = p.scalar_type();
   const bool f64 = dtype == at::kDouble;
@@ -198,6 +213,11 @@ std::tuple<at::Tensor, at::Tensor> full_interval(const at::Tensor &p, const at::
                   "an integer dtype");
     sp = s.to(at::kLong).contiguous();
   }
+  TORCH_CHECK_VALUE(split_at < 0 || (!split.has_value() && split_at <= n_substeps),
+                    "quadtorch::full_interval: split_at must be -1 or, without split, a step in [0, n_substeps], got ",
+                    split_at);
+  TORCH_CHECK_VALUE(!renorm_at_split || (split_at > 0 && split_at < n_substeps),
+                    "quadtorch::full_interval: renorm_at_split needs split_at strictly inside the interval, got ", split_at);
   const at::Tensor veh = vehicle.contiguous(), cst = constants.contiguous();
   at::Tensor out = at::empty({n, NS}, p.options());
   at::Tensor mid = at::empty(keep_split ? at::IntArrayRef{n, NS} : at::IntArrayRef{0}, p.options());
@@ -210,13 +230,13 @@ std::tuple<at::Tensor, at::Tensor> full_interval(const at::Tensor &p, const at::
     const double *d[8];
     for (int i = 0; i < 8; i++) d[i] = rows[i].data_ptr<double>();
     interval<double, 4>(n, int(n_substeps), threads, veh.data_ptr<double>(), vstride, cst.data_ptr<double>(), spp,
-                        d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], rs, out.data_ptr<double>(),
+                        split_at, renorm_at_split, d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], rs, out.data_ptr<double>(),
                         keep_split ? mid.data_ptr<double>() : nullptr);
   } else {
     const float *d[8];
     for (int i = 0; i < 8; i++) d[i] = rows[i].data_ptr<float>();
     interval<float, 8>(n, int(n_substeps), threads, veh.data_ptr<float>(), vstride, cst.data_ptr<float>(), spp,
-                       d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], rs, out.data_ptr<float>(),
+                       split_at, renorm_at_split, d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], rs, out.data_ptr<float>(),
                        keep_split ? mid.data_ptr<float>() : nullptr);
   }
   return {out, mid};
