@@ -319,7 +319,7 @@ def resume_changes(stored: dict, cfg: DictConfig) -> list[str]:
     old, new = _flatten(stored), _flatten(OmegaConf.to_container(cfg, resolve=True))
     old.setdefault("native", False)     # stored before the C++ full model: those runs ran the torch code
     old.setdefault("init_policy", None)  # stored before fine-tuning: started from a fresh network
-    if "algo.grad" in old and old.get("algo.name") == "bptt":
+    if old.get("algo.name") == "bptt":
         old.setdefault("algo.loop", "step")  # stored before the one-call window: one call per step
     if "teacher.enabled" in old and "teacher.enabled" in new and "teacher.warm_start.enabled" not in old:
         old["teacher.warm_start.enabled"] = False        # stored before the teacher's warm start

@@ -11,8 +11,7 @@ from conftest import ds_project_ref, huber_ref, load_group, make_task, reward_ra
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverReward, HoverTask, huber_norm
-from quadtorch.tasks.hover import map_state
-from quadtorch.tasks.runner import Stepper, episode_generator, requires_grad_flags, with_requires_grad
+from quadtorch.tasks.runner import Stepper, episode_generator, later_step_flags, with_requires_grad
 from quadtorch.utils.rotations import matrix_to_euler_zyx
 
 F64 = torch.float64
@@ -766,9 +765,7 @@ def _window_case(compile: bool, grad: str = "simple"):
     env.episode_steps = 5                     # resets inside the window: the return stops at each episode's end
     policy = MLPPolicy(env.obs_dim, [16], env.u_hover)
     stepper, task = env.stepper, env.task
-    probe = map_state(lambda x: x[:1].detach(), env.state)
-    nxt, _ = task.step(probe, policy(task.observe(probe)), torch.Generator().manual_seed(0), grad, auto_reset=False)
-    start = with_requires_grad(env.state, requires_grad_flags(nxt))
+    start = with_requires_grad(env.state, later_step_flags(task, env.state, policy, grad))
     cost = lambda p: 0.1 * p.square().sum(-1)
     return env, policy, stepper, start, cost
 

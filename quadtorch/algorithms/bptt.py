@@ -11,8 +11,8 @@ from torch import Tensor
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
-from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state, map_state
-from quadtorch.tasks.runner import Stepper, episode_generator, requires_grad_flags, with_requires_grad
+from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state
+from quadtorch.tasks.runner import Stepper, episode_generator, later_step_flags, with_requires_grad
 
 
 def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key: str = "algo.lr_schedule"):
@@ -115,7 +115,7 @@ class BPTT:
     def rollout(self, steps: int | None = None, grad: str | None = None) -> Tensor:
         """Differentiable returns ``[N]`` of one window (the auxiliary boundary cost included) with
         gradient mode ``grad`` (``algo.grad`` when ``None``)."""
-        task, policy = self.task, self.policy
+        policy = self.policy
         grad = self.grad_mode if grad is None else grad
         if self._continues_episodes:
             state = detach_state(self.state)
@@ -123,23 +123,11 @@ class BPTT:
             state = self.stepper.reset(self.generator)
         if self.stepper.compiled:
             state = self._like_later_steps(state, grad)
-        steps = self.window if steps is None else steps
-        if self.loop == "block":               # the same steps as one call (one compiled loop)
-            cost = self.boundary_cost if self.boundary_weight > 0 else None
-            self.state, ret = self.stepper.window(state, steps, self.generator, policy, grad, cost)
-            return ret
-        obs = task.observe(state)
-        ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
-        alive = torch.ones(task.num_envs, dtype=torch.bool, device=task.device)
-        for _ in range(steps):
-            state, out = self.stepper.step(state, policy(obs), self.generator, grad)   # auto-reset from ours
-            r = out.reward
-            if self.boundary_weight > 0:
-                r = r - self.boundary_cost(out.next_quad.p)
-            ret = ret + torch.where(alive, r, torch.zeros_like(r))
-            alive = alive & ~(out.terminated | out.truncated)
-            obs = out.obs
-        self.state = state
+        # the window's steps with automatic resets from our generator, each return summed until its
+        # episode ends: one compiled call per step, or all of them as one (algo.loop=block)
+        cost = self.boundary_cost if self.boundary_weight > 0 else None
+        self.state, ret = self.stepper.window(state, self.window if steps is None else steps, self.generator, policy,
+                                              grad, cost, one_call=self.loop == "block")
         return ret
 
     def _like_later_steps(self, state: TaskState, grad: str) -> TaskState:
@@ -147,10 +135,7 @@ class BPTT:
         steps run one compiled variant (:func:`~quadtorch.tasks.runner.with_requires_grad`); the flags
         come from one eager step of one environment."""
         if grad not in self._grad_flags:
-            probe = map_state(lambda x: x[:1].detach(), state)
-            rng = torch.Generator(device=self.task.device).manual_seed(0)
-            nxt, _ = self.task.step(probe, self.policy(self.task.observe(probe)), rng, grad, auto_reset=False)
-            self._grad_flags[grad] = requires_grad_flags(nxt)
+            self._grad_flags[grad] = later_step_flags(self.task, state, self.policy, grad)
         return with_requires_grad(state, self._grad_flags[grad])
 
     def warmup(self) -> None:

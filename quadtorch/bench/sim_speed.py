@@ -45,8 +45,7 @@ import torch
 
 from quadtorch.config import compose_task, resolve_device
 from quadtorch.dynamics import native
-from quadtorch.tasks.hover import map_state
-from quadtorch.tasks.runner import TaskEnv, requires_grad_flags, with_requires_grad
+from quadtorch.tasks.runner import TaskEnv, later_step_flags, with_requires_grad
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.policies import MLPPolicy
 
@@ -130,10 +129,7 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int,
     params = list(policy.parameters()) if policy is not None else []
     flags = None
     if loop == "block" and mode in DIFFERENTIABLE_MODES:   # a window starts with a step output's grad flags
-        probe = map_state(lambda x: x[:1].detach(), task.state)
-        nxt, _ = task.task.step(probe, policy(task.observe(probe)), torch.Generator(device=task.device).manual_seed(0),
-                                mode, auto_reset=False)
-        flags = requires_grad_flags(nxt)
+        flags = later_step_flags(task.task, task.state, policy, mode)
 
     def rollout(memory: PeakMemory | None = None) -> None:
         task.reset()

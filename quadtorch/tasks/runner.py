@@ -78,6 +78,17 @@ def with_requires_grad(state: TaskState, flags: tuple[bool, ...]) -> TaskState:
     return map_state(mark, state)
 
 
+def later_step_flags(task: HoverTask, state: TaskState, policy: Callable[[Tensor], Tensor], grad: str
+                     ) -> tuple[bool, ...]:
+    """The ``requires_grad`` flags a step's output has under ``policy`` and gradient mode ``grad``
+    (one eager step of one environment of ``state``): what :func:`with_requires_grad` gives a
+    window's start so that all its steps run one compiled variant."""
+    probe = map_state(lambda x: x[:1].detach(), state)
+    rng = torch.Generator(device=task.device).manual_seed(0)
+    nxt, _ = task.step(probe, policy(task.observe(probe)), rng, grad, auto_reset=False)
+    return requires_grad_flags(nxt)
+
+
 class Stepper:
     """``reset`` and ``step`` of ``task`` with the tensor work compiled when ``compile``.
 
@@ -153,12 +164,14 @@ class Stepper:
                               tree_flatten(draws[0])[1])
 
     def window(self, state: TaskState, steps: int, generator: torch.Generator, policy: Callable[[Tensor], Tensor],
-               grad: str, cost: Callable[[Tensor], Tensor] | None = None) -> tuple[TaskState, Tensor]:
+               grad: str, cost: Callable[[Tensor], Tensor] | None = None, one_call: bool = True
+               ) -> tuple[TaskState, Tensor]:
         """A BPTT window: ``steps`` policy steps with gradients of mode ``grad`` and automatic resets;
         returns the final state and each environment's differentiable return ``[N]``, its rewards
         (less ``cost(p')`` of each step's new position, when given) until its episode first ends.
 
-        Eager, the steps are single :meth:`step` calls. Compiled, they run as one call: a
+        Eager, or with ``one_call=False``, the steps are single :meth:`step` calls (compiled one by
+        one where the stepper compiles). Compiled with ``one_call``, they run as one call: a
         ``while_loop`` whose backward is another loop (torch's ``while_loop`` autograd keeps each
         step's carry and recomputes the step's graph in the backward), the policy inside both,
         the random numbers drawn before the loop as :meth:`rollout` draws them. Pass ``state`` with
@@ -170,7 +183,7 @@ class Stepper:
             raise ValueError(f"steps: must be at least 1, got {steps}")
         if grad not in DIFFERENTIABLE_MODES:
             raise ValueError(f"grad: a window needs simulator gradients, one of {DIFFERENTIABLE_MODES}, got {grad!r}")
-        if not self.compiled:
+        if not (self.compiled and one_call):
             obs = task.observe(state)
             ret = obs.new_zeros(n)
             alive = torch.ones(n, dtype=torch.bool, device=obs.device)
