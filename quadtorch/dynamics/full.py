@@ -250,6 +250,35 @@ _steps_region = torch.compiler.nested_compile_region(_steps)
 _steps_split_region = torch.compiler.nested_compile_region(_steps_split)
 
 
+class _CanonicalGrad(torch.autograd.Function):
+    """The identity whose backward gives its gradients one memory layout (fresh, contiguous).
+
+    A compiled region's backward is traced once per layout of the gradients reaching it. They come
+    from the next block or from the interval's end in different layouts, so block calls traced and
+    compiled backwards of their own (torch warns: "invoke_subgraph traced multiple backward
+    graphs"); with one layout, each region kind has one backward (docs/benchmarks.md, session 19)."""
+
+    @staticmethod
+    def forward(ctx, *xs):
+        return tuple(x.view_as(x) for x in xs)
+
+    @staticmethod
+    def backward(ctx, *gs):
+        return tuple(None if g is None else g.clone(memory_format=torch.contiguous_format) for g in gs)
+
+
+def _canonical(tree):
+    """``tree``'s tensors through :class:`_CanonicalGrad` where a compiled graph records gradients."""
+    if not (torch.compiler.is_compiling() and torch.is_grad_enabled()):
+        return tree
+    leaves, spec = torch.utils._pytree.tree_flatten(tree)
+    at = [i for i, x in enumerate(leaves) if isinstance(x, Tensor)]
+    out = _CanonicalGrad.apply(*(leaves[i] for i in at))
+    for i, x in zip(at, out):
+        leaves[i] = x
+    return torch.utils._pytree.tree_unflatten(leaves, spec)
+
+
 def _fresh(tree):
     """A copy of every tensor of ``tree`` where compiling: a region's inputs must not alias one
     another (the components are views of one tensor)."""
@@ -270,7 +299,7 @@ def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_sca
     c = _fresh(_axes(command))
     x = _fresh(_unpack(state))
     for _ in range(n_substeps // _BLOCK):
-        x = _steps_region(x, c[0], c[1:], V, dt, _BLOCK)
+        x = _canonical(_steps_region(x, c[0], c[1:], V, dt, _BLOCK))
     x = _steps(x, c[0], c[1:], V, dt, n_substeps % _BLOCK)
     return _pack(x[:1] + (_reorthonormalize(x[1]),) + x[2:])
 
@@ -312,7 +341,8 @@ def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: 
     j = 0
     while j < n_substeps:
         n = min(_BLOCK, n_substeps - j)
-        x, mid = (_steps_split_region if n == _BLOCK else _steps_split)(x, mid, split - j, before, after, V, dt, n)
+        x, mid = _canonical((_steps_split_region if n == _BLOCK else _steps_split)(x, mid, split - j, before, after, V,
+                                                                                  dt, n))
         j += n
     return _pack(x[:1] + (_reorthonormalize(x[1]),) + x[2:]), None if mid is None else _pack(mid)
 
