@@ -248,14 +248,13 @@ class PPO:
         return self.policy(obs)
 
     def warmup(self) -> None:
-        """With ``compile=True``: trigger the compilation of the env's step and reset sampling on a
-        hover command, then restore the episodes and the generator (the result is unchanged)."""
+        """With ``compile=True``: trigger the compilation of the env's step on a hover command, then
+        restore the episodes and the generator (the result is unchanged)."""
         batch = self.batch
         if not batch.compiled:
             return
         state, gen = batch.state, batch.generator.get_state()
         with torch.no_grad():
-            batch.sample_initial()
             batch.step(self.task.u_hover.expand(self.task.num_envs, 4).clone(), auto_reset=False)
         batch.state = state
         batch.generator.set_state(gen)

@@ -422,17 +422,15 @@ class HoverTask:
                                   f"motor time constant scale {tau:g}) makes the body-rate loop unstable at "
                                   f"task.sim_dt = {self.sim_dt:g} s (spectral radius {rho:.3f} >= 1)")
 
-    def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None,
-              sample=None) -> TaskState:
+    def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         """Pure reset: ``n`` (default ``num_envs``) initial states of the ``init`` distribution
-        (default: the task's) drawn from ``generator``. ``sample``: the function that maps the draw
-        to states (default :meth:`reset_from_noise`; a :class:`~quadtorch.tasks.runner.Stepper`
-        passes its compiled copy)."""
+        (default: the task's) drawn from ``generator`` (:meth:`draw_noise`, mapped by
+        :meth:`reset_from_noise`)."""
         init = self.init if init is None else init
         if init not in INIT_MODES:
             raise ConfigError("init", f"must be one of {INIT_MODES}, got {init!r}")
         uniform, normal = self.draw_noise(self.num_envs if n is None else n, init, generator)
-        return (self.reset_from_noise if sample is None else sample)(uniform, normal, self.init_distributions[init])
+        return self.reset_from_noise(uniform, normal, self.init_distributions[init])
 
     def state_from(self, p: Tensor, R: Tensor, v: Tensor | None = None, omega: Tensor | None = None) -> TaskState:
         """A task state from given poses (and velocities), without randomisation (nominal vehicle)."""

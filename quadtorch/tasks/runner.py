@@ -89,12 +89,20 @@ def later_step_flags(task: HoverTask, state: TaskState, policy: Callable[[Tensor
     return requires_grad_flags(nxt)
 
 
-class Stepper:
-    """``reset`` and ``step`` of ``task`` with the tensor work compiled when ``compile``.
+# inductor options of the per-step graph on the CPU: no SIMD code. Inductor vectorises the innermost
+# axis, here the state's 3- and 4-element ones, as masked 8-lane loops; scalar code runs as fast
+# and compiles in about two thirds of the time (docs/benchmarks.md, "Levers measured in session 20")
+_CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 
-    The task's argument checks and random draws stay outside the compiled graph; its pure cores
-    (:meth:`~quadtorch.tasks.HoverTask.step_core`, :meth:`~quadtorch.tasks.HoverTask.reset_from_noise`)
-    are what ``torch.compile`` wraps. ``dynamic`` is ``torch.compile``'s: ``False`` specialises on the
+
+class Stepper:
+    """``reset`` and ``step`` of ``task``, the step's tensor work compiled when ``compile``.
+
+    The task's argument checks and random draws stay outside the compiled graph; its pure step core
+    (:meth:`~quadtorch.tasks.HoverTask.step_core`) is what ``torch.compile`` wraps. The reset
+    (:meth:`~quadtorch.tasks.HoverTask.reset_from_noise`) runs eagerly: it runs once per window or
+    evaluation, and compiling it cost more than it saved (the automatic resets inside a step are
+    part of the compiled core). ``dynamic`` is ``torch.compile``'s: ``False`` specialises on the
     batch size (fastest), ``True`` compiles one kernel for every batch size. Eager and compiled
     steppers draw the same numbers from a generator and give the same states up to float rounding
     (the compiled kernels fuse and reorder operations).
@@ -107,16 +115,16 @@ class Stepper:
         self.compiled = bool(compile)
         if self.compiled:
             raise_recompile_limit()
-            self._core = torch.compile(task.step_core, dynamic=dynamic)
-            self._sample = torch.compile(task.reset_from_noise, dynamic=dynamic)
+            options = _CPU_STEP_OPTIONS if task.device.type == "cpu" else None
+            self._core = torch.compile(task.step_core, dynamic=dynamic, options=options)
         else:
-            self._core, self._sample = task.step_core, task.reset_from_noise
+            self._core = task.step_core
         self._dynamic = dynamic
         self._block = None                    # the compiled rollout loop, built at its first call
         self._windows: dict = {}              # the compiled BPTT windows, per (grad, cost or not)
 
     def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
-        return self.task.reset(generator, n, init, sample=self._sample)
+        return self.task.reset(generator, n, init)
 
     def step(self, state: TaskState, action: Tensor, generator: torch.Generator | None = None,
              grad: str | None = None, auto_reset: bool | None = None, init: str | None = None
