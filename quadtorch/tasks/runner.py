@@ -91,7 +91,7 @@ def later_step_flags(task: HoverTask, state: TaskState, policy: Callable[[Tensor
 
 # inductor options of the per-step graph on the CPU: no SIMD code. Inductor vectorises the innermost
 # axis, here the state's 3- and 4-element ones, as masked 8-lane loops; scalar code runs as fast
-# and compiles in about two thirds of the time (docs/benchmarks.md, "Levers measured in session 20")
+# and compiles faster (docs/benchmarks.md, "Levers measured in session 20")
 _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 
 
