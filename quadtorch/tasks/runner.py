@@ -49,6 +49,16 @@ def raise_recompile_limit(limit: int = 256) -> None:
         cfg.accumulated_recompile_limit = 4 * limit
 
 
+def _tuple_leaves(x: Any, out: list) -> list:
+    """The leaves of nested tuples (``None`` and tensors), in ``tree_flatten``'s order."""
+    if isinstance(x, tuple):
+        for y in x:
+            _tuple_leaves(y, out)
+    else:
+        out.append(x)
+    return out
+
+
 def episode_generator(task: HoverTask, seed: int) -> torch.Generator:
     """A loop's generator of episodes, seeded with ``seed``; its stream starts after one reset draw
     of ``task.num_envs`` states, where a task's own generator stood once it had drawn its first
@@ -167,9 +177,17 @@ class Stepper:
     def _draws(self, n: int, steps: int, generator: torch.Generator):
         """``steps`` steps' random numbers, drawn in the order single steps draw them, stacked ``[T, ...]``."""
         task = self.task
-        draws = [task.draw_step(n, task.init, generator) for _ in range(steps)]
-        return tree_unflatten([None if x[0] is None else torch.stack(x) for x in zip(*(tree_flatten(d)[0] for d in draws))],
-                              tree_flatten(draws[0])[1])
+        leaves, spec = tree_flatten(task.draw_step(n, task.init, generator))
+        columns = [[x] for x in leaves]
+        for _ in range(steps - 1):
+            # the draws are nested tuples: a plain walk, since a pytree flatten per step cost more
+            # than the step's own draws at small batches
+            got = _tuple_leaves(task.draw_step(n, task.init, generator), [])
+            if len(got) != len(columns):
+                raise RuntimeError("HoverTask.draw_step: the steps' draws differ in structure")
+            for column, x in zip(columns, got):
+                column.append(x)
+        return tree_unflatten([None if c[0] is None else torch.stack(c) for c in columns], spec)
 
     def window(self, state: TaskState, steps: int, generator: torch.Generator, policy: Callable[[Tensor], Tensor],
                grad: str, cost: Callable[[Tensor], Tensor] | None = None, one_call: bool = True
