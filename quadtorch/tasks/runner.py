@@ -50,8 +50,8 @@ def raise_recompile_limit(limit: int = 256) -> None:
 
 
 def _tuple_leaves(x: Any, out: list) -> list:
-    """The leaves of nested tuples (``None`` and tensors), in ``tree_flatten``'s order."""
-    if isinstance(x, tuple):
+    """The leaves of nested tuples and lists (``None`` and tensors), in ``tree_flatten``'s order."""
+    if isinstance(x, (tuple, list)):
         for y in x:
             _tuple_leaves(y, out)
     else:
@@ -184,7 +184,8 @@ class Stepper:
             # than the step's own draws at small batches
             got = _tuple_leaves(task.draw_step(n, task.init, generator), [])
             if len(got) != len(columns):
-                raise RuntimeError("HoverTask.draw_step: the steps' draws differ in structure")
+                raise RuntimeError(f"{type(task).__name__}.draw_step: every step must draw the same nested tuples "
+                                   f"of tensors (or None), got {len(got)} leaves after {len(columns)}")
             for column, x in zip(columns, got):
                 column.append(x)
         return tree_unflatten([None if c[0] is None else torch.stack(c) for c in columns], spec)
