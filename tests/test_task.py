@@ -745,15 +745,20 @@ def test_rollout_is_stepping_one_by_one(obs, overrides):
 
 
 def test_compiled_rollout_agrees_with_the_eager_one():
-    """Compiled, the loop is one graph (the policy inside); its values are the eager ones to float rounding."""
+    """Compiled, the loop is one graph (the policy inside, its products of 3 rows as inductor's own
+    loops on the CPU); its values are the eager ones to float rounding."""
+    from torch._dynamo.utils import counters
     torch.manual_seed(0)
     eager, compiled = make_task(num_envs=3, grad="none", seed=1), make_task(num_envs=3, grad="none", seed=1, compile=True)
     for env in (eager, compiled):
         env.episode_steps = 6
     policy = MLPPolicy(eager.obs_dim, [16], eager.u_hover)
+    before = dict(counters["inductor"])
     with torch.no_grad():
         want_obs, want = eager.rollout(15, policy)
         got_obs, got = compiled.rollout(15, policy)
+    grew = lambda key: counters["inductor"][key] > before.get(key, 0)
+    assert grew("decompose_addmm") or grew("fxgraph_cache_hit")     # a cache hit compiles nothing
     torch.testing.assert_close(got_obs, want_obs, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(got.reward, want.reward, rtol=1e-4, atol=1e-6)
     assert torch.equal(got.truncated, want.truncated) and torch.equal(want.truncated, torch.full((3,), 2))

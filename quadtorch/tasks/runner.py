@@ -104,6 +104,28 @@ def later_step_flags(task: HoverTask, state: TaskState, policy: Callable[[Tensor
 # and compiles faster (docs/benchmarks.md, "Levers measured in session 20")
 _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 
+# the one-call loops on the CPU: a matrix product of at most this many rows (the policy's layers at
+# small batches) becomes inductor's own fused multiply-and-sum loop (torch's ``decompose_mm_pass``)
+# instead of a BLAS call, whose small-product path runs far below memory speed there; above it BLAS
+# is faster (docs/benchmarks.md, "Levers measured in session 22")
+_CPU_SMALL_PRODUCT_ROWS = 8
+
+
+def _loop_options(device: torch.device, **cpu_options) -> dict | None:
+    """Inductor options of a one-call loop on ``device`` (``None`` off the CPU: the defaults)."""
+    if device.type != "cpu":
+        return None
+    try:     # torch 2.13 reads the pass's threshold from its module, not from the options: set it there
+        from torch._inductor.fx_passes import decompose_mem_bound_mm as pass_module
+        if hasattr(pass_module, "cpu_max_first_dimension_decomposition"):
+            # only graphs whose options ask for the pass run it: other compiles are unchanged
+            pass_module.cpu_max_first_dimension_decomposition = _CPU_SMALL_PRODUCT_ROWS
+    except ImportError:      # a torch without the pass ignores the option
+        pass
+    # the threshold in the options is what the compile cache's key sees
+    return {**cpu_options, "post_grad_fusion_options": {
+        "decompose_mm_pass": {"cpu_max_first_dimension_decomposition": _CPU_SMALL_PRODUCT_ROWS}}}
+
 
 class Stepper:
     """``reset`` and ``step`` of ``task``, the step's tensor work compiled when ``compile``.
@@ -167,7 +189,7 @@ class Stepper:
         draws = self._draws(n, steps, generator)
         with torch.no_grad():
             if self.compiled and self._block is None:
-                options = {"cpp_wrapper": True} if task.device.type == "cpu" else None
+                options = _loop_options(task.device, cpp_wrapper=True)
                 self._block = torch.compile(self._rollout_block, dynamic=self._dynamic, options=options)
             state, obs, record, bad = (self._block or self._rollout_block)(state, steps, draws, policy, action)
         if task.check_finite and bool(bad.any()):
@@ -228,7 +250,8 @@ class Stepper:
         state = map_state(lambda x: x.contiguous() if x.numel() else x.new_empty(x.shape), state)
         key = (grad, cost is not None)
         if key not in self._windows:
-            self._windows[key] = torch.compile(self._window_loop, dynamic=self._dynamic)
+            self._windows[key] = torch.compile(self._window_loop, dynamic=self._dynamic,
+                                               options=_loop_options(task.device))
         # the loop's count is a data-dependent size of the stored carries, which inductor compiles
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):
