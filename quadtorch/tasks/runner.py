@@ -106,9 +106,10 @@ _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 
 # the one-call loops on the CPU: a matrix product of at most this many rows (the policy's layers at
 # small batches) becomes inductor's own fused multiply-and-sum loop (torch's ``decompose_mm_pass``)
-# instead of a BLAS call, whose small-product path runs far below memory speed there; above it BLAS
-# is faster (docs/benchmarks.md, "Levers measured in session 22")
-_CPU_SMALL_PRODUCT_ROWS = 8
+# instead of a BLAS call, whose small-product path runs far below memory speed there; from about 8
+# rows on the BPTT window's backward ran no faster with it (docs/benchmarks.md, "Levers measured in
+# session 22")
+_CPU_SMALL_PRODUCT_ROWS = 4
 
 
 def _loop_options(device: torch.device, **cpu_options) -> dict | None:
