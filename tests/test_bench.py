@@ -214,3 +214,17 @@ def test_sim_speed_runs_every_mode_and_prints_the_ratios(tmp_path, capsys):
     by = {(r["envs"], r["mode"]): r["steps_per_s"] for r in rows}
     assert f"{by[(3, 'rollout')] / by[(3, 'policy')]:.2f}" in ratio_rows[1]
     assert json.loads((tmp_path / "speed.json").read_text())[0]["steps"] == 4
+
+
+def test_compare_options_times_two_compiles_of_a_loop_in_turns(capsys):
+    """A: the rollout loop with BLAS products; B: the stepper's own options, whose products of 3
+    rows are inductor's loops on the CPU. The two compute the same returns to rounding."""
+    from quadtorch.bench.compare_options import main
+
+    rows = main(["--loop", "rollout", "--envs", "3", "--steps", "5", "--rounds", "1", "--per-round", "1",
+                 "--hidden", "16", "--a", '{"cpp_wrapper": true}', "--b", "default"])
+    (row,) = rows
+    assert row["envs"] == 3 and row["a_steps_per_s"] > 0 and row["b_steps_per_s"] > 0
+    assert row["b_over_a"] == pytest.approx(row["b_steps_per_s"] / row["a_steps_per_s"])
+    assert row["max_return_diff"] < 1e-5
+    assert "rollout 3 envs: A " in capsys.readouterr().out

@@ -1,0 +1,101 @@
+"""Two sets of inductor options for a one-call loop, compiled in one process and timed in turns.
+
+On a noisy machine (a shared 2-core VM's speed wanders by 2x from one minute to the next) only
+variants timed side by side compare. ``A`` and ``B`` each get their own task and policy (the same
+seed) and their own compile of the loop; rounds alternate between them::
+
+    python -m quadtorch.bench.compare_options --loop rollout --envs 1,4 \\
+        --a '{"cpp_wrapper": true}' --b default
+
+``default`` is the options the :class:`~quadtorch.tasks.runner.Stepper` gives that loop itself.
+``--loop``: ``rollout`` (the policy in the loop, no gradients: ``Stepper.rollout``), ``sim`` (the
+same with the hover command) or ``window`` (a BPTT window with the simple surrogate, forward and
+backward: ``Stepper.window``). Prints steps/s of each, ``B / A``, and the largest difference of
+their returns.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+
+from quadtorch.bench.sim_speed import make_task
+from quadtorch.policies import MLPPolicy
+from quadtorch.tasks.runner import _loop_options, later_step_flags, with_requires_grad
+
+
+def _options(text: str, loop: str, device: torch.device) -> dict | None:
+    if text == "default":
+        return _loop_options(device, cpp_wrapper=True) if loop != "window" else _loop_options(device)
+    return json.loads(text)
+
+
+def _variant(loop: str, envs: int, options: dict | None, hidden: list[int], steps: int):
+    """A task, its policy and one timed call of the loop compiled with ``options``."""
+    device = torch.device("cpu")
+    task = make_task(envs, "rollout" if loop != "window" else "simple", device, torch.float32, True)
+    torch.manual_seed(0)
+    policy = MLPPolicy(task.obs_dim, hidden, task.u_hover) if loop != "sim" else None
+    stepper = task.stepper
+    if loop == "window":
+        stepper._windows[("simple", False)] = torch.compile(stepper._window_loop, dynamic=False, options=options)
+        flags = later_step_flags(task.task, task.state, policy, "simple")
+    else:
+        stepper._block = torch.compile(stepper._rollout_block, dynamic=False, options=options)
+    hover = task.u_hover.expand(envs, 4).clone()
+
+    def once() -> tuple[float, torch.Tensor]:
+        task.reset()
+        start = time.perf_counter()
+        if loop == "window":
+            task.state, ret = stepper.window(with_requires_grad(task.state, flags), steps, task.generator, policy,
+                                             "simple")
+            (-ret.mean()).backward()
+            for p in policy.parameters():
+                p.grad = None
+        else:
+            with torch.no_grad():
+                _, record = task.rollout(steps, policy, None if policy is not None else hover)
+            ret = record.reward
+        return time.perf_counter() - start, ret.detach()
+    return once
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--loop", choices=("rollout", "sim", "window"), default="rollout")
+    ap.add_argument("--envs", default="1", help="comma-separated batch sizes")
+    ap.add_argument("--a", default="default", help="inductor options of A: JSON, or 'default'")
+    ap.add_argument("--b", default="default", help="inductor options of B: JSON, or 'default'")
+    ap.add_argument("--rounds", type=int, default=5, help="rounds of A then B")
+    ap.add_argument("--per-round", type=int, default=3, help="timed calls of each variant per round")
+    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--hidden", default="512,512")
+    args = ap.parse_args(argv)
+    hidden = [int(h) for h in args.hidden.split(",")]
+    device = torch.device("cpu")
+    rows = []
+    for envs in [int(e) for e in args.envs.split(",")]:
+        a = _variant(args.loop, envs, _options(args.a, args.loop, device), hidden, args.steps)
+        b = _variant(args.loop, envs, _options(args.b, args.loop, device), hidden, args.steps)
+        warm = (a()[0], b()[0])                  # the compiles
+        diff = float((a()[1] - b()[1]).abs().max())
+        times: tuple[list[float], list[float]] = ([], [])
+        for _ in range(args.rounds):
+            for variant, out in ((a, times[0]), (b, times[1])):
+                out.extend(variant()[0] for _ in range(args.per_round))
+        ta, tb = statistics.median(times[0]), statistics.median(times[1])
+        row = {"loop": args.loop, "envs": envs, "a_steps_per_s": envs * args.steps / ta,
+               "b_steps_per_s": envs * args.steps / tb, "b_over_a": ta / tb, "warmup_s": warm, "max_return_diff": diff}
+        rows.append(row)
+        print(f"{args.loop} {envs} envs: A {row['a_steps_per_s']:,.0f} steps/s, B {row['b_steps_per_s']:,.0f}, "
+              f"B / A {row['b_over_a']:.2f} (warm-ups {warm[0]:.1f} / {warm[1]:.1f} s, the second compile shares "
+              f"the first's caches; largest return difference {diff:.2e})", flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
