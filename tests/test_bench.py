@@ -227,4 +227,5 @@ def test_compare_options_times_two_compiles_of_a_loop_in_turns(capsys):
     assert row["envs"] == 3 and row["a_steps_per_s"] > 0 and row["b_steps_per_s"] > 0
     assert row["b_over_a"] == pytest.approx(row["b_steps_per_s"] / row["a_steps_per_s"])
     assert row["max_return_diff"] < 1e-5
+    assert row["decomposed_products"] == [0, 2]          # the two layers of B
     assert "rollout 3 envs: A " in capsys.readouterr().out

@@ -64,6 +64,12 @@ def _variant(loop: str, envs: int, options: dict | None, hidden: list[int], step
     return once
 
 
+def _decomposed() -> int:
+    """Matrix products that inductor's ``decompose_mm_pass`` has replaced in this process so far."""
+    from torch._dynamo.utils import counters
+    return sum(counters["inductor"][k] for k in ("decompose_mm", "decompose_addmm", "decompose_bmm"))
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--loop", choices=("rollout", "sim", "window"), default="rollout")
@@ -81,7 +87,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for envs in [int(e) for e in args.envs.split(",")]:
         a = _variant(args.loop, envs, _options(args.a, args.loop, device), hidden, args.steps)
         b = _variant(args.loop, envs, _options(args.b, args.loop, device), hidden, args.steps)
-        warm = (a()[0], b()[0])                  # the compiles
+        warm, decomposed = [], []
+        for variant in (a, b):                   # the compiles, and the products inductor decomposed in each
+            before = _decomposed()
+            warm.append(variant()[0])
+            decomposed.append(_decomposed() - before)
         diff = float((a()[1] - b()[1]).abs().max())
         times: tuple[list[float], list[float]] = ([], [])
         for _ in range(args.rounds):
@@ -89,11 +99,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 out.extend(variant()[0] for _ in range(args.per_round))
         ta, tb = statistics.median(times[0]), statistics.median(times[1])
         row = {"loop": args.loop, "envs": envs, "a_steps_per_s": envs * args.steps / ta,
-               "b_steps_per_s": envs * args.steps / tb, "b_over_a": ta / tb, "warmup_s": warm, "max_return_diff": diff}
+               "b_steps_per_s": envs * args.steps / tb, "b_over_a": ta / tb, "warmup_s": warm, "decomposed_products": decomposed,
+               "max_return_diff": diff}
         rows.append(row)
         print(f"{args.loop} {envs} envs: A {row['a_steps_per_s']:,.0f} steps/s, B {row['b_steps_per_s']:,.0f}, "
               f"B / A {row['b_over_a']:.2f} (warm-ups {warm[0]:.1f} / {warm[1]:.1f} s, the second compile shares "
-              f"the first's caches; largest return difference {diff:.2e})", flush=True)
+              f"the first's caches; products decomposed {decomposed[0]} / {decomposed[1]}; largest return difference "
+              f"{diff:.2e})", flush=True)
     return rows
 
 
