@@ -1,7 +1,7 @@
 """Two sets of inductor options for a one-call loop, compiled in one process and timed in turns.
 
-On a noisy machine (a shared 2-core VM's speed wanders by 2x from one minute to the next) only
-variants timed side by side compare. ``A`` and ``B`` each get their own task and policy (the same
+On a machine whose speed wanders from one minute to the next (a shared VM), only variants timed
+side by side compare. ``A`` and ``B`` each get their own task and policy (the same
 seed) and their own compile of the loop; rounds alternate between them::
 
     python -m quadtorch.bench.compare_options --loop rollout --envs 1,4 \\
@@ -99,8 +99,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 out.extend(variant()[0] for _ in range(args.per_round))
         ta, tb = statistics.median(times[0]), statistics.median(times[1])
         row = {"loop": args.loop, "envs": envs, "a_steps_per_s": envs * args.steps / ta,
-               "b_steps_per_s": envs * args.steps / tb, "b_over_a": ta / tb, "warmup_s": warm, "decomposed_products": decomposed,
-               "max_return_diff": diff}
+               "b_steps_per_s": envs * args.steps / tb, "b_over_a": ta / tb, "warmup_s": warm,
+               "decomposed_products": decomposed, "max_return_diff": diff}
         rows.append(row)
         print(f"{args.loop} {envs} envs: A {row['a_steps_per_s']:,.0f} steps/s, B {row['b_steps_per_s']:,.0f}, "
               f"B / A {row['b_over_a']:.2f} (warm-ups {warm[0]:.1f} / {warm[1]:.1f} s, the second compile shares "
