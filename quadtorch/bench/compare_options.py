@@ -7,11 +7,11 @@ seed) and their own compile of the loop; rounds alternate between them::
     python -m quadtorch.bench.compare_options --loop rollout --envs 1,4 \\
         --a '{"cpp_wrapper": true}' --b default
 
-``default`` is the options the :class:`~quadtorch.tasks.runner.Stepper` gives that loop itself.
+``default`` leaves the loop to the :class:`~quadtorch.tasks.runner.Stepper`, compiled with its own options.
 ``--loop``: ``rollout`` (the policy in the loop, no gradients: ``Stepper.rollout``), ``sim`` (the
 same with the hover command) or ``window`` (a BPTT window with the simple surrogate, forward and
-backward: ``Stepper.window``). Prints steps/s of each, ``B / A``, and the largest difference of
-their returns.
+backward: ``Stepper.window``), each call timed as ``sim_speed`` times it (the reset included).
+Prints steps/s of each, ``B / A``, and the largest difference of their returns.
 """
 from __future__ import annotations
 
@@ -22,45 +22,34 @@ import time
 
 import torch
 
-from quadtorch.bench.sim_speed import make_task
+from quadtorch.bench.sim_speed import make_rollout, make_task
 from quadtorch.policies import MLPPolicy
-from quadtorch.tasks.runner import _loop_options, later_step_flags, with_requires_grad
 
 
-def _options(text: str, loop: str, device: torch.device) -> dict | None:
-    if text == "default":
-        return _loop_options(device, cpp_wrapper=True) if loop != "window" else _loop_options(device)
-    return json.loads(text)
+def _options(text: str) -> dict | None | str:
+    """JSON options, or ``"default"``: the stepper compiles the loop itself."""
+    return "default" if text == "default" else json.loads(text)
 
 
-def _variant(loop: str, envs: int, options: dict | None, hidden: list[int], steps: int):
-    """A task, its policy and one timed call of the loop compiled with ``options``."""
-    device = torch.device("cpu")
-    task = make_task(envs, "rollout" if loop != "window" else "simple", device, torch.float32, True)
+def _variant(loop: str, envs: int, options: dict | None | str, hidden: list[int], steps: int):
+    """A task, its policy and one timed call of the loop compiled with ``options``: the call that
+    ``sim_speed`` times (``make_rollout``), so the reset is inside."""
+    mode = {"rollout": "rollout", "sim": "sim", "window": "simple"}[loop]
+    task = make_task(envs, mode, torch.device("cpu"), torch.float32, True)
     torch.manual_seed(0)
     policy = MLPPolicy(task.obs_dim, hidden, task.u_hover) if loop != "sim" else None
     stepper = task.stepper
-    if loop == "window":
-        stepper._windows[("simple", False)] = torch.compile(stepper._window_loop, dynamic=False, options=options)
-        flags = later_step_flags(task.task, task.state, policy, "simple")
-    else:
-        stepper._block = torch.compile(stepper._rollout_block, dynamic=False, options=options)
-    hover = task.u_hover.expand(envs, 4).clone()
+    if options != "default":       # in place of the loop the stepper would compile at its first call
+        if loop == "window":
+            stepper._windows[(mode, False)] = torch.compile(stepper._window_loop, dynamic=False, options=options)
+        else:
+            stepper._block = torch.compile(stepper._rollout_block, dynamic=False, options=options)
+    rollout = make_rollout(task, policy, mode, steps, "block")
 
     def once() -> tuple[float, torch.Tensor]:
-        task.reset()
         start = time.perf_counter()
-        if loop == "window":
-            task.state, ret = stepper.window(with_requires_grad(task.state, flags), steps, task.generator, policy,
-                                             "simple")
-            (-ret.mean()).backward()
-            for p in policy.parameters():
-                p.grad = None
-        else:
-            with torch.no_grad():
-                _, record = task.rollout(steps, policy, None if policy is not None else hover)
-            ret = record.reward
-        return time.perf_counter() - start, ret.detach()
+        ret = rollout()
+        return time.perf_counter() - start, ret
     return once
 
 
@@ -82,11 +71,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--hidden", default="512,512")
     args = ap.parse_args(argv)
     hidden = [int(h) for h in args.hidden.split(",")]
-    device = torch.device("cpu")
     rows = []
     for envs in [int(e) for e in args.envs.split(",")]:
-        a = _variant(args.loop, envs, _options(args.a, args.loop, device), hidden, args.steps)
-        b = _variant(args.loop, envs, _options(args.b, args.loop, device), hidden, args.steps)
+        a = _variant(args.loop, envs, _options(args.a), hidden, args.steps)
+        b = _variant(args.loop, envs, _options(args.b), hidden, args.steps)
         warm, decomposed = [], []
         for variant in (a, b):                   # the compiles, and the products inductor decomposed in each
             before = _decomposed()

@@ -131,7 +131,7 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int,
     if loop == "block" and mode in DIFFERENTIABLE_MODES:   # a window starts with a step output's grad flags
         flags = later_step_flags(task.task, task.state, policy, mode)
 
-    def rollout(memory: PeakMemory | None = None) -> None:
+    def rollout(memory: PeakMemory | None = None) -> torch.Tensor:
         task.reset()
         obs = task.observe(task.state)
         ret = torch.zeros(task.num_envs, dtype=task.dtype, device=task.device)
@@ -158,6 +158,7 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int,
                 p.grad = None
         if task.device.type == "cuda":
             torch.cuda.synchronize(task.device)
+        return ret.detach()             # each environment's return (or the policy's summed outputs)
 
     return rollout
 

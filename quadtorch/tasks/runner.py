@@ -106,9 +106,8 @@ _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 
 # the one-call loops on the CPU: a matrix product of at most this many rows (the policy's layers at
 # small batches) becomes inductor's own fused multiply-and-sum loop (torch's ``decompose_mm_pass``)
-# instead of a BLAS call, whose small-product path runs far below memory speed there; from about 8
-# rows on the BPTT window's backward ran no faster with it (docs/benchmarks.md, "Levers measured in
-# session 22")
+# instead of a BLAS call, whose small-product path runs far below memory speed there; at more rows
+# the BPTT window's backward gained nothing (docs/benchmarks.md, "Levers measured in session 22")
 _CPU_SMALL_PRODUCT_ROWS = 4
 
 
@@ -208,7 +207,7 @@ class Stepper:
             got = _tuple_leaves(task.draw_step(n, task.init, generator), [])
             if len(got) != len(columns):
                 raise RuntimeError(f"{type(task).__name__}.draw_step: every step must draw the same nested tuples "
-                                   f"of tensors (or None), got {len(got)} leaves after {len(columns)}")
+                                   f"(or lists) of tensors (or None), got {len(got)} leaves after {len(columns)}")
             for column, x in zip(columns, got):
                 column.append(x)
         return tree_unflatten([None if c[0] is None else torch.stack(c) for c in columns], spec)
