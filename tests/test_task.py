@@ -817,12 +817,36 @@ def test_compiled_window_agrees_with_single_steps():
         torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-6)
 
 
-def test_window_refuses_bad_arguments():
+def test_compiled_window_step_compiles_once_and_agrees_with_eager_steps():
+    """BPTT's default window (``one_call=False``): compiled, each step is one graph with the policy
+    inside, compiled once for the whole window (its start has a later step's grad flags, its return
+    starts requiring grad), with the returns and policy gradients of eager steps to rounding."""
+    from torch._dynamo.utils import counters
+    eager, policy, stepper, start, cost = _window_case(compile=False)
+    compiled, _, cstepper, cstart, _ = _window_case(compile=True)
+    _, want = stepper.window(start, 6, eager.generator, policy, "simple", cost, one_call=False)
+    before = counters["stats"]["unique_graphs"]
+    _, got = cstepper.window(cstart, 6, compiled.generator, policy, "simple", cost, one_call=False)
+    assert counters["stats"]["unique_graphs"] - before == 1
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    for a, b in zip(_window_grads(policy, got), _window_grads(policy, want)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7)
+
+
+def test_window_refuses_bad_arguments_and_names_a_non_finite_action():
     env, policy, stepper, start, _ = _window_case(compile=False)
     with pytest.raises(ValueError, match="steps"):
         stepper.window(start, 0, env.generator, policy, "simple")
     with pytest.raises(ValueError, match="grad"):
         stepper.window(start, 3, env.generator, policy, "none")
+    with pytest.raises(ValueError, match="action"):
+        stepper.window(start, 3, env.generator, lambda obs: policy(obs)[:, :3], "simple")
+
+    def broken(obs):                          # environment 2 gets NaN actions
+        u = policy(obs)
+        return torch.where(torch.arange(4).unsqueeze(-1) == 2, float("nan"), u)
+    with pytest.raises(NonFiniteError, match=r"environments \[2\]"):
+        stepper.window(start, 3, env.generator, broken, "simple")
 
 
 def test_rollout_refuses_bad_arguments_and_names_a_non_finite_action():

@@ -154,6 +154,7 @@ class Stepper:
         self._dynamic = dynamic
         self._block = None                    # the compiled rollout loop, built at its first call
         self._windows: dict = {}              # the compiled BPTT windows, per (grad, cost or not)
+        self._window_step_compiled = None     # a window's step with the policy inside, compiled at its first call
 
     def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         return self.task.reset(generator, n, init)
@@ -192,8 +193,7 @@ class Stepper:
                 options = _loop_options(task.device, cpp_wrapper=True)
                 self._block = torch.compile(self._rollout_block, dynamic=self._dynamic, options=options)
             state, obs, record, bad = (self._block or self._rollout_block)(state, steps, draws, policy, action)
-        if task.check_finite and bool(bad.any()):
-            raise NonFiniteError(f"action: NaN or Inf in environments {bad.nonzero().flatten().tolist()[:10]}")
+        self._refuse_non_finite(bad)
         return state, obs, record
 
     def _draws(self, n: int, steps: int, generator: torch.Generator):
@@ -219,13 +219,15 @@ class Stepper:
         returns the final state and each environment's differentiable return ``[N]``, its rewards
         (less ``cost(p')`` of each step's new position, when given) until its episode first ends.
 
-        Eager, or with ``one_call=False``, the steps are single :meth:`step` calls (compiled one by
-        one where the stepper compiles). Compiled with ``one_call``, they run as one call: a
-        ``while_loop`` whose backward is another loop (torch's ``while_loop`` autograd keeps each
-        step's carry and recomputes the step's graph in the backward), the policy inside both,
-        the random numbers drawn before the loop as :meth:`rollout` draws them. Pass ``state`` with
-        the ``requires_grad`` flags a step's output has (:func:`with_requires_grad`): the loop's
-        carries keep one layout. A non-finite action is refused after the loop, naming its environments."""
+        Eager, or with ``one_call=False``, it is one call per step of :meth:`_window_step` (the
+        policy, the task's step core, the cost and the return so far; compiled as one graph, forward
+        and backward, where the stepper compiles), each step's random numbers drawn as :meth:`step`
+        draws them. Compiled with ``one_call``, the steps run as one call: a ``while_loop`` of the
+        same step whose backward is another loop (torch's ``while_loop`` autograd keeps each step's
+        carry and recomputes the step's graph in the backward), the random numbers drawn before the
+        loop as :meth:`rollout` draws them. Pass ``state`` with the ``requires_grad`` flags a step's
+        output has (:func:`with_requires_grad`): every step then runs one compiled variant. A
+        non-finite action is refused after the window, naming its environments."""
         task = self.task
         n, steps = state.t.shape[0], int(steps)
         if steps < 1:
@@ -233,15 +235,21 @@ class Stepper:
         if grad not in DIFFERENTIABLE_MODES:
             raise ValueError(f"grad: a window needs simulator gradients, one of {DIFFERENTIABLE_MODES}, got {grad!r}")
         if not (self.compiled and one_call):
+            if self.compiled and self._window_step_compiled is None:
+                self._window_step_compiled = torch.compile(self._window_step, dynamic=self._dynamic,
+                                                           options=_CPU_STEP_OPTIONS if task.device.type == "cpu" else None)
+            step = self._window_step_compiled if self.compiled else self._window_step
             obs = task.observe(state)
-            ret = obs.new_zeros(n)
+            # compiled, the return starts as a zero that requires grad, as every later step's does:
+            # dynamo guards on the flag, and a second variant would compile the step again
+            ret = obs.new_zeros(n).requires_grad_(self.compiled)
             alive = torch.ones(n, dtype=torch.bool, device=obs.device)
+            bad = torch.zeros(n, dtype=torch.bool, device=obs.device)
             for _ in range(steps):
-                state, out = self.step(state, policy(obs), generator, grad)
-                r = out.reward if cost is None else out.reward - cost(out.next_quad.p)
-                ret = ret + torch.where(alive, r, torch.zeros_like(r))
-                alive = alive & ~(out.terminated | out.truncated)
-                obs = out.obs
+                noise, obs_rand, wind_rand = task.draw_step(n, task.init, generator)
+                state, obs, ret, alive, bad = step(state, obs, ret, alive, bad, noise, obs_rand, wind_rand,
+                                                   policy, grad, cost)
+            self._refuse_non_finite(bad)
             return state, ret
         draws = self._draws(n, steps, generator)
         # one memory layout for every start (a fresh state or the last window's, whose empty fields,
@@ -256,9 +264,28 @@ class Stepper:
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):
             state, ret, bad = self._windows[key](state, steps, draws, policy, grad, cost)
-        if task.check_finite and bool(bad.any()):
-            raise NonFiniteError(f"action: NaN or Inf in environments {bad.nonzero().flatten().tolist()[:10]}")
+        self._refuse_non_finite(bad)
         return state, ret
+
+    def _refuse_non_finite(self, bad: Tensor) -> None:
+        """Raise :class:`NonFiniteError` naming the environments whose flag in ``bad`` ``[N]`` is set
+        (a non-finite action somewhere in a loop), where the task checks actions."""
+        if self.task.check_finite and bool(bad.any()):
+            raise NonFiniteError(f"action: NaN or Inf in environments {bad.nonzero().flatten().tolist()[:10]}")
+
+    def _window_step(self, state: TaskState, obs: Tensor, ret: Tensor, alive: Tensor, bad: Tensor, noise, obs_rand,
+                     wind_rand, policy, grad: str, cost):
+        """One step of a BPTT window: ``policy``'s action, the task's step core, the return so far
+        (the step's reward, less ``cost`` of the new position, added while the episode is ``alive``)
+        and the flags of non-finite actions. A function of tensors only, so that it compiles whole
+        (:meth:`window`'s steps, one call each or in its loop)."""
+        u = policy(obs)
+        self.task.check_action(u, obs.shape[0])
+        state, obs, r, term, trunc, quad = self.task.step_core(state, u, noise, grad, obs_rand, wind_rand)
+        if cost is not None:
+            r = r - cost(quad.p)
+        return (state, obs, ret + torch.where(alive, r, torch.zeros_like(r)), alive & ~(term | trunc),
+                bad | ~torch.isfinite(u).all(-1))
 
     def _window_loop(self, state: TaskState, steps: int, draws, policy, grad: str, cost):
         """The loop of :meth:`window` (``torch.compile`` traces it whole)."""
@@ -277,15 +304,12 @@ class Stepper:
 
         def body(i, ret, alive, bad, *flat):
             state, obs = tree_unflatten(list(flat), spec)
-            u = policy(obs)
             at = i.reshape(1)
             noise, obs_rand, wind_rand = tree_unflatten([None if x is None else x.index_select(0, at)[0] for x in leaves], tree)
-            state, obs, r, term, trunc, quad = task.step_core(state, u, noise, grad, obs_rand, wind_rand)
-            if cost is not None:
-                r = r - cost(quad.p)
+            state, obs, ret, alive, bad = self._window_step(state, obs, ret, alive, bad, noise, obs_rand, wind_rand,
+                                                            policy, grad, cost)
             out = [x.clone() for x in tree_flatten((state, obs))[0]]
-            return (i + 1, ret + torch.where(alive, r, torch.zeros_like(r)), alive & ~(term | trunc),
-                    bad | ~torch.isfinite(u).all(-1), *out)
+            return (i + 1, ret, alive, bad, *out)
 
         out = while_loop(cond, body, carry)
         state, _ = tree_unflatten(list(out[4:]), spec)
