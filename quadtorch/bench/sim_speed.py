@@ -19,8 +19,9 @@ compares across machines and days better than steps per second do.
 ``--loop block`` (default) runs ``sim`` and ``rollout`` as one call of ``TaskEnv.rollout`` (all
 steps in one compiled loop, the policy inside: what a gradient-free rollout can cost);
 ``--loop step`` calls the step once per policy step, as PPO and the evaluator do. ``--bptt-loop``
-is the BPTT modes' choice, BPTT's ``algo.loop``: ``step`` (default, one call per step) or
-``block`` (the window as one call of ``Stepper.window``, one compiled loop forward and backward).
+is the BPTT modes' choice, BPTT's ``algo.loop``: ``step`` (default: ``Stepper.window`` with one
+compiled call per step, the policy inside, as BPTT trains) or ``block`` (the window as one call,
+one compiled loop forward and backward).
 
 Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
 the default config, after warm-up runs that trigger ``torch.compile``; the median of
@@ -128,7 +129,7 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int,
     hover = task.u_hover.expand(task.num_envs, 4).clone()
     params = list(policy.parameters()) if policy is not None else []
     flags = None
-    if loop == "block" and mode in DIFFERENTIABLE_MODES:   # a window starts with a step output's grad flags
+    if mode in DIFFERENTIABLE_MODES:   # a window starts with a step output's grad flags
         flags = later_step_flags(task.task, task.state, policy, mode)
 
     def rollout(memory: PeakMemory | None = None) -> torch.Tensor:
@@ -139,9 +140,9 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int,
         if loop == "block" and mode in BLOCK_MODES:     # all steps in one call (TaskEnv.rollout)
             _, record = task.rollout(steps, policy, None if policy is not None else hover)
             ret, one_by_one = record.reward, 0
-        elif loop == "block" and mode in DIFFERENTIABLE_MODES:   # the BPTT window in one call (Stepper.window)
+        elif mode in DIFFERENTIABLE_MODES:   # BPTT's window (Stepper.window): one call, or one call per step
             start = with_requires_grad(task.state, flags)
-            task.state, ret = task.stepper.window(start, steps, task.generator, policy, mode)
+            task.state, ret = task.stepper.window(start, steps, task.generator, policy, mode, one_call=loop == "block")
             one_by_one = 0
         for _ in range(one_by_one):
             if mode in POLICY_MODES:           # the network alone, on the same observations
