@@ -9,7 +9,8 @@ runs the loop decides the rest:
   ``torch.compile`` (or not): a trainer, the evaluator, the torchrl env or a benchmark builds one
   and so owns the compilation and its recompile limit; its :meth:`~Stepper.rollout` runs many
   steps without gradients as one call (one compiled loop), its :meth:`~Stepper.window` a BPTT
-  window with gradients (one compiled loop and its backward loop);
+  window with gradients (one compiled graph per step, the policy inside, or one compiled loop and
+  its backward loop);
 * :class:`TaskEnv` -- the episodes in flight and their seeded generator around a :class:`Stepper`
   (``env.reset()``, ``env.step(action)``), for code that wants a stateful batch: the torchrl
   adapter, interactive use, tests.
