@@ -295,6 +295,9 @@ def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_sca
     """``n_substeps`` full-model steps under one constant command (attitude re-orthonormalised at the end)."""
     if native.applicable(*state, command, thrust_scale, drag_scale):
         return _native(state, command, command, None, n_substeps, thrust_scale, drag_scale, P, dt, external, False)[0]
+    if (end := _native_grad(state, command, command, None, n_substeps, thrust_scale, drag_scale, P, dt,
+                            external)) is not None:
+        return end
     V = _fresh(_vehicle(P, thrust_scale, drag_scale, dt, external))
     c = _fresh(_axes(command))
     x = _fresh(_unpack(state))
@@ -305,22 +308,27 @@ def full_interval(state: QuadState, command: Tensor, n_substeps: int, thrust_sca
 
 
 def full_interval_segments(state: QuadState, commands: Tensor, substeps: tuple[int, ...], thrust_scale: Tensor,
-                           drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None = None
-                           ) -> tuple[QuadState, list[QuadState]]:
+                           drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None = None,
+                           keep_starts: bool = True) -> tuple[QuadState, list[QuadState]]:
     """A control interval of consecutive segments: ``substeps[k]`` steps under ``commands[:, k]``
     ``[N, K, 4]``, each a :func:`full_interval` (re-orthonormalised at its end). Returns the end
-    state and the state at the start of every segment. Two segments (a fixed command delay) run
-    in the kernel as one call of the same values, bit for bit, where it runs."""
-    if len(substeps) == 2 and substeps[0] > 0 and substeps[1] > 0 and \
-            native.applicable(*state, commands, thrust_scale, drag_scale):
+    state and the state at the start of every segment (an empty list without ``keep_starts``).
+    Two segments (a fixed command delay) run in the kernel as one call of the same values, bit for
+    bit, where it runs, with its backward where a gradient flows (without ``keep_starts``)."""
+    two = len(substeps) == 2 and substeps[0] > 0 and substeps[1] > 0
+    if two and native.applicable(*state, commands, thrust_scale, drag_scale):
         end, mid = _native(state, commands[:, 0], commands[:, 1], None, sum(substeps), thrust_scale, drag_scale, P,
                            dt, external, True, split_at=substeps[0])
-        return end, [state, mid]
+        return end, [state, mid] if keep_starts else []
+    if two and not keep_starts and (end := _native_grad(state, commands[:, 0], commands[:, 1], None, sum(substeps),
+                                                        thrust_scale, drag_scale, P, dt, external,
+                                                        split_at=substeps[0])) is not None:
+        return end, []
     starts = []
     for k, n in enumerate(substeps):
         starts.append(state)
         state = full_interval(state, commands[:, k], n, thrust_scale, drag_scale, P, dt, external)
-    return state, starts
+    return state, starts if keep_starts else []
 
 
 def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: Tensor, n_substeps: int,
@@ -334,6 +342,9 @@ def full_interval_split(state: QuadState, before: Tensor, after: Tensor, split: 
     needs), the state each environment had at its split (else ``None``)."""
     if native.applicable(*state, before, after, thrust_scale, drag_scale):
         return _native(state, before, after, split, n_substeps, thrust_scale, drag_scale, P, dt, external, keep_split)
+    if not keep_split and (end := _native_grad(state, before, after, split, n_substeps, thrust_scale, drag_scale, P,
+                                               dt, external)) is not None:
+        return end, None
     V = _fresh(_vehicle(P, thrust_scale, drag_scale, dt, external))
     before, after = _fresh(_axes(before)), _fresh(_axes(after))
     x = _fresh(_unpack(state))
@@ -353,13 +364,10 @@ def _tree_where(mask: Tensor, a, b):
     return torch.where(mask, a, b)
 
 
-def _native(state: QuadState, before: Tensor, after: Tensor, split: Tensor | None, n_substeps: int,
-            thrust_scale: Tensor, drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None,
-            keep_split: bool, split_at: int | None = None) -> tuple[QuadState, QuadState | None]:
-    """The interval in the C++ kernel (:mod:`quadtorch.dynamics.native`): no autograd graph.
-    ``split_at``: the step where every vehicle changes from ``before`` to ``after``, the attitude
-    re-orthonormalised there (two consecutive intervals in one call)."""
-    n, like = state.p.shape[0], state.p
+def _native_parameters(P: QuadrotorParams, thrust_scale: Tensor, drag_scale: Tensor, dt: float,
+                       external: Tensor | None, like: Tensor) -> tuple[Tensor, Tensor]:
+    """The kernel's per-vehicle parameter rows ``[N, VEHICLE_WIDTH]`` and constants ``[CONSTANT_WIDTH]``."""
+    n = like.shape[0]
     C = P if P.controller is None else P.controller
     columns = ((P.thrust_coefficient * thrust_scale, 1), (P.drag_coefficient * drag_scale, 3), (P.mass, 1),
                (P.inertia, 3), (P.inertia_inv, 3), (P.motor_time_constant, 1),
@@ -372,6 +380,53 @@ def _native(state: QuadState, before: Tensor, after: Tensor, split: Tensor | Non
                P.rotor_inertia, P.gravity, dt, _SMALL_ANGLE_SQ)
     constants = torch.cat((P.allocation.reshape(16), C.allocation_inv.reshape(16), P.directions,
                            *(like.new_full((1,), float(x)) for x in scalars)))
+    return vehicle, constants
+
+
+def _native(state: QuadState, before: Tensor, after: Tensor, split: Tensor | None, n_substeps: int,
+            thrust_scale: Tensor, drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None,
+            keep_split: bool, split_at: int | None = None) -> tuple[QuadState, QuadState | None]:
+    """The interval in the C++ kernel (:mod:`quadtorch.dynamics.native`): no autograd graph.
+    ``split_at``: the step where every vehicle changes from ``before`` to ``after``, the attitude
+    re-orthonormalised there (two consecutive intervals in one call)."""
+    vehicle, constants = _native_parameters(P, thrust_scale, drag_scale, dt, external, state.p)
     end, mid = native.full_interval_op(*state, before, after, split, vehicle, constants, n_substeps, keep_split,
                                        -1 if split_at is None else split_at, split_at is not None)
     return QuadState(*native.state_rows(end)), QuadState(*native.state_rows(mid)) if keep_split else None
+
+
+class _NativeInterval(torch.autograd.Function):
+    """The kernel's interval with the kernel's backward: the gradient autograd through the torch
+    code gives (``grad=full``), at a fraction of its cost and of its compile time, and with only
+    the inputs saved (the backward runs the interval again)."""
+
+    @staticmethod
+    def forward(ctx, p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_substeps, split_at,
+                renorm):
+        end, _ = native.full_interval_op(p, R, v, omega, motor, acc, before, after, split, vehicle, constants,
+                                         n_substeps, False, split_at, renorm)
+        ctx.save_for_backward(p, R, v, omega, motor, acc, before, after, split, vehicle, constants)
+        ctx.args = (n_substeps, split_at, renorm)
+        return end
+
+    @staticmethod
+    def backward(ctx, grad):
+        g = native.full_interval_vjp_op(*ctx.saved_tensors, *ctx.args, grad)
+        w = native.STATE_WIDTH
+        return (*native.state_rows(g[:, :w]), g[:, w:w + 4], g[:, w + 4:]) + (None,) * 6
+
+
+def _native_grad(state: QuadState, before: Tensor, after: Tensor, split: Tensor | None, n_substeps: int,
+                 thrust_scale: Tensor, drag_scale: Tensor, P: QuadrotorParams, dt: float, external: Tensor | None,
+                 split_at: int | None = None) -> QuadState | None:
+    """The interval in the C++ kernel with its backward where a gradient flows through it to the
+    state or the commands only; ``None`` where the kernel cannot run it (not enabled, not a CPU
+    tensor of float32/64) or a gradient would reach the vehicle's parameters (the torch code then)."""
+    if not native.differentiable(*state, before, after):
+        return None
+    vehicle, constants = _native_parameters(P, thrust_scale, drag_scale, dt, external, state.p)
+    if vehicle.requires_grad or constants.requires_grad:
+        return None
+    end = _NativeInterval.apply(*state, before, after, split, vehicle, constants, n_substeps,
+                                -1 if split_at is None else split_at, split_at is not None)
+    return QuadState(*native.state_rows(end))

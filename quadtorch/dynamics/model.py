@@ -73,7 +73,7 @@ class QuadrotorDynamics:
             return full_interval_split(state, commands[:, 0], commands[:, 1], split, self.substeps, thrust_scale,
                                        drag_scale, P, self.schedule.sim_dt, external, keep_split=False)[0]
         return full_interval_segments(state, commands, self.schedule.substeps, thrust_scale, drag_scale, P,
-                                      self.schedule.sim_dt, external)[0]
+                                      self.schedule.sim_dt, external, keep_starts=False)[0]
 
 
 def split_commands(history: Tensor, delay_steps: Tensor, substeps: int) -> tuple[Tensor, Tensor]:

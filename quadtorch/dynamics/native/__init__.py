@@ -48,6 +48,8 @@ VEHICLE_WIDTH, CONSTANT_WIDTH = 22, 45
 # one row of the kernel's state: p, R (row-major), v, omega, motor, acc (the QuadState fields)
 STATE_SHAPES = ((3,), (3, 3), (3,), (3,), (4,), (3,))
 STATE_WIDTH = sum(math.prod(s) for s in STATE_SHAPES)
+# one row of the backward's gradients: the state's, then those of the commands before and after the split
+GRAD_WIDTH = STATE_WIDTH + 8
 
 _mode = "auto"
 _lib = None            # the loaded library, False once building failed
@@ -157,7 +159,8 @@ def _library(required: bool = False):
             try:
                 path = _build()
                 lib = ctypes.CDLL(str(path))
-                if tuple(lib.quadtorch_layout(i) for i in range(3)) != (VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH):
+                if tuple(lib.quadtorch_layout(i) for i in range(4)) != (VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH,
+                                                                     GRAD_WIDTH):
                     raise RuntimeError("full_model.cpp and its Python binding disagree on the parameter layout")
                 torch.ops.load_library(str(path))      # registers the op's CPU kernel
                 _lib, _ready = lib, True
@@ -183,6 +186,21 @@ def applicable(*tensors: Tensor) -> bool:
         return False
     if torch.compiler.is_compiling():
         return _ready              # built by prepare() before tracing: no compiler call inside a graph
+    return _library(required=_mode == "on") is not None
+
+
+def differentiable(*tensors: Tensor) -> bool:
+    """Whether the kernel with its backward may run on these inputs: enabled, on the CPU,
+    float32/64, and a gradient to flow through them (else :func:`applicable` is the test)."""
+    if _mode == "off":
+        return False
+    t = tensors[0]
+    if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
+        return False
+    if not (torch.is_grad_enabled() and any(x.requires_grad for x in tensors if isinstance(x, Tensor))):
+        return False
+    if torch.compiler.is_compiling():
+        return _ready
     return _library(required=_mode == "on") is not None
 
 
@@ -213,11 +231,33 @@ def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_su
     return p.new_empty((n, STATE_WIDTH)), p.new_empty((n, STATE_WIDTH) if keep_split else (0,))
 
 
+_LIBRARY.define("full_interval_vjp(Tensor p, Tensor R, Tensor v, Tensor omega, Tensor motor, Tensor acc, "
+                "Tensor before, Tensor after, Tensor? split, Tensor vehicle, Tensor constants, int n_substeps, "
+                "int split_at, bool renorm_at_split, Tensor grad) -> Tensor")
+# The backward of ``full_interval`` (its end state; the inputs as there): ``grad`` ``[N, STATE_WIDTH]``
+# the gradient of the end state's rows, the result ``[N, GRAD_WIDTH]`` the gradients of ``p, R, v,
+# omega, motor, acc`` (rows as the state's), ``before`` and ``after``. What autograd through the torch
+# code gives, to rounding (tests/test_native.py).
+
+
+@torch.library.register_fake("quadtorch::full_interval_vjp")
+def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_substeps, split_at, renorm_at_split,
+      grad):
+    return p.new_empty((p.shape[0], GRAD_WIDTH))
+
+
 def full_interval_op(*args):
     """``torch.ops.quadtorch.full_interval`` (the C++ library loaded first)."""
     if not _ready:
         _library(required=True)
     return torch.ops.quadtorch.full_interval(*args)
+
+
+def full_interval_vjp_op(*args):
+    """``torch.ops.quadtorch.full_interval_vjp`` (the C++ library loaded first)."""
+    if not _ready:
+        _library(required=True)
+    return torch.ops.quadtorch.full_interval_vjp(*args)
 
 
 def state_rows(x: Tensor) -> tuple[Tensor, ...]:
