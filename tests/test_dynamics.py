@@ -221,7 +221,12 @@ def test_surrogate_omega_gradient_goes_to_last_command(params64):
 
 
 # ------------------------------------------------------------------------------- full-mode gradient
-def test_full_mode_rollout_gradcheck(params64):
+@pytest.mark.parametrize("native_mode", ["on", "off"])
+def test_full_mode_rollout_gradcheck(params64, native_mode):
+    """Two control steps of ``grad=full`` against finite differences: through the C++ kernel's
+    backward (``on``) and through autograd of the torch code (``off``)."""
+    if native_mode == "on" and not native.prepare():
+        pytest.skip("no C++ compiler builds the native full model here")
     P = params64
     sched = delay_schedule(0.0, 0.005, 0.001)            # 5 sub-steps per control step, no delay
     dyn = QuadrotorDynamics(P, sched, grad="full")
@@ -245,7 +250,8 @@ def test_full_mode_rollout_gradcheck(params64):
         return torch.cat((s.p, s.R.flatten(1), s.v, s.omega, s.motor / P.hover_motor_speed), dim=-1)
 
     inputs = [x.clone().requires_grad_() for x in (p, R, v, w, motor, u)]
-    assert torch.autograd.gradcheck(rollout, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
+    with native.using(native_mode):
+        assert torch.autograd.gradcheck(rollout, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
 
 
 def test_grad_none_builds_no_graph(params64):

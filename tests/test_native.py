@@ -1,7 +1,7 @@
-"""The C++ full model (quadtorch/dynamics/native) against the torch code it replaces where no
-gradient flows through the full model: same values to float rounding, the split state, randomised
-vehicles, wind, a broken vehicle that stays its own, the custom op inside torch.compile, and the
-fallback when no compiler builds it."""
+"""The C++ full model (quadtorch/dynamics/native) against the torch code it replaces: same values
+to float rounding, the split state, randomised vehicles, wind, a broken vehicle that stays its
+own, the custom op inside torch.compile, and the fallback when no compiler builds it; its
+hand-written backward against autograd through the torch code and against finite differences."""
 import warnings
 
 import pytest
@@ -129,22 +129,123 @@ def test_the_op_refuses_inputs_of_another_shape_or_dtype_by_name():
             native.full_interval_op(*wrong)
 
 
-def test_native_runs_only_where_no_graph_is_needed():
-    """With inputs that require grad and grad enabled, the torch code runs (its graph reaches the
-    inputs); without grad, the kernel (no graph)."""
+def test_with_a_graph_the_kernel_runs_with_its_backward_and_without_one_alone():
+    """With inputs that require grad, the kernel runs with its backward (its graph reaches the
+    inputs); without grad, the kernel alone (no graph); a gradient that would reach the vehicle's
+    parameters takes the torch code, whose graph reaches them."""
     P, _, s, before, *_ = _case(torch.float64, n=4)
     leaf = s.v.clone().requires_grad_(True)
     state = s._replace(v=leaf)
     ones = torch.ones(4, 1, dtype=torch.float64)
     with native.using("on"):
         out = full_interval(state, before, 20, ones, ones, P, 0.001)
-        assert out.p.grad_fn is not None
+        assert "_NativeInterval" in type(out.p.grad_fn.next_functions[0][0]).__name__
         (g,) = torch.autograd.grad(out.p.sum(), leaf)
         assert torch.all(g > 0)              # dp/dv = sum of the steps' dt (about 0.02) per axis
         with torch.no_grad():
             out2 = full_interval(state, before, 20, ones, ones, P, 0.001)
+        scale = ones.clone().requires_grad_(True)
+        out3 = full_interval(state, before, 20, scale, ones, P, 0.001)
+        assert "_NativeInterval" not in type(out3.p.grad_fn).__name__
+        (g_scale,) = torch.autograd.grad(out3.v[:, 2].sum(), scale)
+        assert torch.all(g_scale != 0)       # more thrust, more upward speed: the torch code's graph
     assert out2.p.grad_fn is None
     _close(out2, out.detach(), torch.float64)
+    _close(out3, out.detach(), torch.float64)
+
+
+def _grads(mode, which, dtype, seed=1):
+    """Every input's gradient of a random linear function of an interval's end state."""
+    from quadtorch.dynamics.full import full_interval_segments
+
+    _, Ps, s, before, after, split, ts, ds, ext = _case(dtype)
+    with native.using(mode):
+        state = QuadState(*(t.clone().requires_grad_(True) for t in s))
+        b, a = before.clone().requires_grad_(True), after.clone().requires_grad_(True)
+        if which == "split":      # a delay of each environment's own
+            end, _ = full_interval_split(state, b, a, split, 20, ts, ds, Ps, 0.001, ext, keep_split=False)
+        elif which == "segments":  # a fixed delay: one call, re-orthonormalised at the change
+            end, _ = full_interval_segments(state, torch.stack((b, a), 1), (7, 13), ts, ds, Ps, 0.001, ext,
+                                            keep_starts=False)
+        else:                     # one command
+            end = full_interval(state, b, 20, ts, ds, Ps, 0.001, ext)
+        g = torch.Generator().manual_seed(seed)
+        loss = sum((t * torch.randn(t.shape, generator=g, dtype=dtype)).sum() for t in end)
+        grads = torch.autograd.grad(loss, [*state, b, a], allow_unused=True)
+    return end, [torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, [*s, before, after])]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("which", ["split", "segments", "one"])
+def test_native_backward_equals_autograd_through_the_torch_code(dtype, which):
+    """The kernel's backward gives what autograd through the torch code gives, every input's
+    gradient (the state, both commands), with randomised vehicles, wind, body rates on both sides
+    of the exponential map's Taylor branch and saturated rotors."""
+    end, got = _grads("on", which, dtype)
+    end_t, want = _grads("off", which, dtype)
+    _close(end, end_t, dtype)
+    for name, x, y in zip((*QuadState._fields, "before", "after"), got, want):
+        scale = y.abs().max().clamp(min=1.0)
+        tol = 1e-11 if dtype == torch.float64 else 2e-4
+        assert (x - y).abs().max() <= tol * scale, name
+    assert got[5].abs().max() == 0           # the last acceleration is recomputed, never read
+
+
+def test_native_backward_passes_gradcheck():
+    """The kernel's vector-Jacobian product against finite differences of the kernel itself
+    (float64), both kinds of split and the re-orthonormalisation at the change."""
+    from quadtorch.dynamics.full import _NativeInterval, _native_parameters
+
+    _, Ps, s, before, after, split, ts, ds, ext = _case(torch.float64, n=3)
+    vehicle, constants = _native_parameters(Ps, ts, ds, 0.001, ext, s.p)
+    inputs = [t.clone().requires_grad_(True) for t in (*s, before, after)]
+    with native.using("on"):
+        for rows, at, renorm in ((split[:3] % 6, -1, False), (None, 2, True), (None, -1, False)):
+            f = lambda *x: _NativeInterval.apply(*x, rows, vehicle, constants, 6, at, renorm)
+            assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore:Your compiler for AOTAutograd")   # the recording backend's own
+def test_compiled_backward_calls_the_kernel_and_gives_the_eager_gradients():
+    """Under torch.compile with a graph (``grad=full``) the forward and the backward are one call of
+    the kernel's ops each (nothing of the model traced), with the eager gradients."""
+    from torch._dynamo.testing import AotEagerAndRecordGraphs
+
+    _, Ps, s, before, after, split, ts, ds, ext = _case(torch.float32)
+
+    def f(state, b, a):
+        end, _ = full_interval_split(state, b, a, split, 20, ts, ds, Ps, 0.001, ext, keep_split=False)
+        return sum((x * x).sum() for x in end)
+
+    def grads(fn):
+        state = QuadState(*(t.clone().requires_grad_(True) for t in s))
+        b, a = before.clone().requires_grad_(True), after.clone().requires_grad_(True)
+        return torch.autograd.grad(fn(state, b, a), [*state, b, a], allow_unused=True)
+
+    torch._dynamo.reset()
+    rec = AotEagerAndRecordGraphs()
+    with native.using("on"):
+        got, want = grads(torch.compile(f, backend=rec, fullgraph=True)), grads(f)
+    (fw,), (bw,) = rec.fw_graphs, rec.bw_graphs
+    for graph, op in ((fw, "full_interval.default"), (bw, "full_interval_vjp")):
+        calls = [n for n in graph.graph.nodes if n.op == "call_function" and "quadtorch" in str(n.target)]
+        assert len(calls) == 1 and op in str(calls[0].target), [str(n.target) for n in calls]
+        assert not [n for n in graph.graph.nodes if n.op == "call_function" and "sqrt" in str(n.target)]
+    for x, y in zip(got, want):
+        if y is not None:
+            torch.testing.assert_close(x, y, rtol=0, atol=0)
+    torch._dynamo.reset()
+
+
+def test_the_backward_refuses_a_gradient_of_another_shape_by_name():
+    _, _, s, before, after, split, *_ = _case(torch.float32, n=5)
+    vehicle, constants = torch.zeros(5, native.VEHICLE_WIDTH), torch.zeros(native.CONSTANT_WIDTH)
+    args = [*s, before, after, split, vehicle, constants, 20, -1, False]
+    assert native.full_interval_vjp_op(*args, torch.zeros(5, native.STATE_WIDTH)).shape == (5, native.GRAD_WIDTH)
+    for bad in (torch.zeros(5, native.STATE_WIDTH - 1), torch.zeros(4, native.STATE_WIDTH),
+                torch.zeros(5, native.STATE_WIDTH, dtype=torch.float64)):
+        with pytest.raises(ValueError, match="full_interval: grad must be"):
+            native.full_interval_vjp_op(*args, bad)
 
 
 def test_a_broken_vehicle_stays_its_own():
@@ -193,8 +294,8 @@ def test_the_kernel_builds_into_an_empty_cache(monkeypatch, tmp_path):
     assert path.parent == tmp_path and [p.name for p in tmp_path.iterdir()] == [path.name]
     assert native._build() == path and path.stat().st_mtime_ns == native._build().stat().st_mtime_ns
     lib = ctypes.CDLL(str(path))
-    assert [lib.quadtorch_layout(i) for i in range(3)] == [native.VEHICLE_WIDTH, native.CONSTANT_WIDTH,
-                                                           native.STATE_WIDTH]
+    assert [lib.quadtorch_layout(i) for i in range(4)] == [native.VEHICLE_WIDTH, native.CONSTANT_WIDTH,
+                                                           native.STATE_WIDTH, native.GRAD_WIDTH]
 
 
 def test_modes_are_checked_and_a_missing_compiler_falls_back(monkeypatch, tmp_path):
