@@ -4,9 +4,11 @@ One sub-step follows the order of SPEC.md ("Full model"): controller -> rotor th
 current rotor speeds -> body drag -> rigid-body update (explicit Euler, exact exponential map
 for the attitude) -> exact first-order rotor step. All tensors are batched ``[N, ...]``.
 
-Where no autograd graph is needed, :func:`full_interval` and :func:`full_interval_split` run the
-same model in the C++ kernel of :mod:`quadtorch.dynamics.native` (the configuration's ``native``);
-a change to the model here must be made there too (tests/test_native.py compares the two).
+On the CPU, :func:`full_interval` and :func:`full_interval_split` run the same model in the C++
+kernel of :mod:`quadtorch.dynamics.native` (the configuration's ``native``): forward only where no
+autograd graph is needed, with the kernel's hand-written backward where a gradient flows to the
+state or the commands (``grad=full``). A change to the model here must be made there too, forward
+and backward (tests/test_native.py compares the two).
 """
 from __future__ import annotations
 

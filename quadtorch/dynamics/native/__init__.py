@@ -1,11 +1,13 @@
-"""The full model's control interval as a compiled C++ kernel (CPU, forward only).
+"""The full model's control interval as a compiled C++ kernel (CPU), with its backward.
 
 Where no gradient has to flow through the full model (the forward pass of the surrogate-gradient
 step, every rollout without gradients) :func:`quadtorch.dynamics.full.full_interval` and
 :func:`~quadtorch.dynamics.full.full_interval_split` run ``full_model.cpp`` instead of their
 torch code: the same equations in the same order, each group of vehicles kept in SIMD registers
-over all integration steps of the interval. Autograd through the full model (``grad=full``),
-CUDA tensors and dtypes other than float32/float64 keep the torch code.
+over all integration steps of the interval. Where a gradient flows to the state or the commands
+(``grad=full``) they run it with the kernel's backward, ``quadtorch::full_interval_vjp``: the
+gradient autograd through the torch code gives. CUDA tensors, dtypes other than float32/float64
+and gradients that reach the vehicle's parameters keep the torch code.
 
 The kernel is built once per machine and torch version with the system C++ compiler (``$CXX``,
 else ``g++``, ``c++`` or ``clang++``; the one torch.compile uses on a CPU) against torch's headers
@@ -174,34 +176,28 @@ def _library(required: bool = False):
         return _lib or None
 
 
-def applicable(*tensors: Tensor) -> bool:
-    """Whether the kernel may run on these inputs: enabled, on the CPU, float32/64, and no
-    autograd graph to build through them (the kernel has no backward)."""
-    if _mode == "off":
-        return False
+def _usable(tensors: tuple, graph: bool) -> bool:
+    """Enabled, CPU tensors of float32/64, a graph through them or not as asked, and built."""
     t = tensors[0]
-    if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
+    if _mode == "off" or t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
         return False
-    if torch.is_grad_enabled() and any(x.requires_grad for x in tensors if isinstance(x, Tensor)):
+    if graph != (torch.is_grad_enabled() and any(x.requires_grad for x in tensors if isinstance(x, Tensor))):
         return False
     if torch.compiler.is_compiling():
         return _ready              # built by prepare() before tracing: no compiler call inside a graph
     return _library(required=_mode == "on") is not None
 
 
+def applicable(*tensors: Tensor) -> bool:
+    """Whether the kernel may run on these inputs without a graph: enabled, on the CPU, float32/64,
+    and no autograd graph to build through them."""
+    return _usable(tensors, graph=False)
+
+
 def differentiable(*tensors: Tensor) -> bool:
     """Whether the kernel with its backward may run on these inputs: enabled, on the CPU,
     float32/64, and a gradient to flow through them (else :func:`applicable` is the test)."""
-    if _mode == "off":
-        return False
-    t = tensors[0]
-    if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
-        return False
-    if not (torch.is_grad_enabled() and any(x.requires_grad for x in tensors if isinstance(x, Tensor))):
-        return False
-    if torch.compiler.is_compiling():
-        return _ready
-    return _library(required=_mode == "on") is not None
+    return _usable(tensors, graph=True)
 
 
 def prepare() -> bool:

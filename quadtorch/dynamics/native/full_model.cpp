@@ -1,8 +1,10 @@
 // The full quadrotor model of quadtorch/dynamics/full.py over one control interval, for many
-// vehicles at once, forward only (no autograd): what the surrogate-gradient step and every
-// rollout without gradients need. Same equations, same order of operations as full.py (the tests
-// compare the two); quadtorch/dynamics/native/__init__.py builds this file with the system C++
-// compiler (against torch's headers) and loads it as the torch custom op ``quadtorch::full_interval``.
+// vehicles at once: the forward pass (what the surrogate-gradient step and every rollout without
+// gradients need) and its vector-Jacobian product (BPTT through the full model, grad=full). Same
+// equations, same order of operations as full.py; the backward gives what autograd through it
+// gives (the tests compare both); quadtorch/dynamics/native/__init__.py builds this file with the
+// system C++ compiler (against torch's headers) and loads it as the torch custom ops
+// ``quadtorch::full_interval`` and ``quadtorch::full_interval_vjp``.
 //
 // Layout: L vehicles share one SIMD register (GCC vector extensions), a group of L vehicles
 // keeps its whole state in registers over all integration steps of the interval; groups run in
