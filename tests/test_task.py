@@ -806,12 +806,15 @@ def test_window_loop_gives_the_returns_and_gradients_of_single_steps(grad):
 
 
 @pytest.mark.slow
-def test_compiled_window_agrees_with_single_steps():
-    """Compiled (inductor, about a minute here), the window's returns and gradients are those of single steps to rounding."""
-    eager, policy, stepper, start, cost = _window_case(compile=False)
-    compiled, _, cstepper, cstart, _ = _window_case(compile=True)
-    _, want = stepper.window(start, 8, eager.generator, policy, "simple", cost)
-    _, got = cstepper.window(cstart, 8, compiled.generator, policy, "simple", cost)
+@pytest.mark.parametrize("grad", ["simple", "full"])
+def test_compiled_window_agrees_with_single_steps(grad):
+    """Compiled (inductor, about a minute here), the window's returns and gradients are those of
+    single steps to rounding; with ``full`` through the C++ kernel's backward, whose gradients the
+    loop's backward carries from step to step."""
+    eager, policy, stepper, start, cost = _window_case(compile=False, grad=grad)
+    compiled, _, cstepper, cstart, _ = _window_case(compile=True, grad=grad)
+    _, want = stepper.window(start, 8, eager.generator, policy, grad, cost)
+    _, got = cstepper.window(cstart, 8, compiled.generator, policy, grad, cost)
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
     for a, b in zip(_window_grads(policy, got), _window_grads(policy, want)):
         torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-6)

@@ -415,7 +415,10 @@ class _NativeInterval(torch.autograd.Function):
     def backward(ctx, grad):
         g = native.full_interval_vjp_op(*ctx.saved_tensors, *ctx.args, grad)
         w = native.STATE_WIDTH
-        return (*native.state_rows(g[:, :w]), g[:, w:w + 4], g[:, w + 4:]) + (None,) * 6
+        # compact gradients, as the inputs' own: a while_loop's backward (algo.loop=block) carries
+        # them from step to step and requires the layout to stay the same
+        grads = (*native.state_rows(g[:, :w]), g[:, w:w + 4], g[:, w + 4:])
+        return tuple(x.clone(memory_format=torch.contiguous_format) for x in grads) + (None,) * 6
 
 
 def _native_grad(state: QuadState, before: Tensor, after: Tensor, split: Tensor | None, n_substeps: int,
