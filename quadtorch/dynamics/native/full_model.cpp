@@ -181,6 +181,27 @@ struct Group {
     const auto now = (V{} + T(s)) < sp;
     for (int k = 0; k < 4; k++) c[k] = now ? c0[k] : c1[k];
   }
+
+  // The interval's integration steps on the group's state, in place; ``at(s)`` sees the state at
+  // the start of step ``s`` (re-orthonormalised at the split where asked), ``pre`` (where given)
+  // keeps the attitude from before that re-orthonormalisation.
+  template <typename At>
+  void run(const Rows<T> &in, At at, V *pre = nullptr) {
+    for (int s = 0; s < in.n_sub; s++) {
+      if (in.renorm && s == in.split_at) {   // the end of the first command's steps
+        V rn[9];
+        if (pre)
+          for (int k = 0; k < 9; k++) pre[k] = r[k];
+        polar_step<T>(r, rn);
+        for (int k = 0; k < 9; k++) r[k] = rn[k];
+      }
+      at(s);
+      V c[4];
+      command(s, c);
+      Step<T, L> k;
+      substep<T, L>(in.cst, q, decay, c, x, r, u, w, m, a, k);
+    }
+  }
 };
 
 // Threads only where the work outweighs OpenMP's fork/join (small batches run on one thread).
@@ -196,12 +217,7 @@ void interval(int64_t N, int nthreads, const Rows<T> &in, T *out, T *mid) {
     const int nl = N - i0 < L ? int(N - i0) : L;
     Group<T, L> G(in, i0, nl);
     V *x = G.x, *r = G.r, *u = G.u, *w = G.w, *m = G.m, *a = G.a;
-    for (int s = 0; s < in.n_sub; s++) {
-      if (in.renorm && s == in.split_at) {   // the end of the first command's steps
-        V rn[9];
-        polar_step<T>(r, rn);
-        for (int k = 0; k < 9; k++) r[k] = rn[k];
-      }
+    G.run(in, [&](int s) {
       if (mid)   // the state at the split, where the surrogate backward needs it
         for (int l = 0; l < nl; l++)
           if (G.sp[l] == T(s)) {
@@ -210,11 +226,7 @@ void interval(int64_t N, int nthreads, const Rows<T> &in, T *out, T *mid) {
             for (int k = 0; k < 9; k++) o[OR + k] = r[k][l];
             for (int k = 0; k < 4; k++) o[OM + k] = m[k][l];
           }
-      V c[4];
-      G.command(s, c);
-      Step<T, L> k;
-      substep<T, L>(in.cst, G.q, G.decay, c, x, r, u, w, m, a, k);
-    }
+    });
     V rn[9];   // re-orthonormalised at the end of the interval
     polar_step<T>(r, rn);
     for (int k = 0; k < 9; k++)
@@ -385,25 +397,15 @@ void interval_vjp(int64_t N, int nthreads, const Rows<T> &in, const T *grad, T *
     const int64_t i0 = g * L;
     const int nl = N - i0 < L ? int(N - i0) : L;
     Group<T, L> G(in, i0, nl);
-    V *x = G.x, *r = G.r, *u = G.u, *w = G.w, *m = G.m, *a = G.a;
+    V *r = G.r, *u = G.u, *w = G.w, *m = G.m;
     std::vector<V> starts(size_t(n_sub) * 19);   // r, u, w, m at the start of every step
     V before_renorm[9];
-    for (int s = 0; s < n_sub; s++) {
-      if (in.renorm && s == in.split_at) {
-        V rn[9];
-        for (int k = 0; k < 9; k++) before_renorm[k] = r[k];
-        polar_step<T>(r, rn);
-        for (int k = 0; k < 9; k++) r[k] = rn[k];
-      }
+    G.run(in, [&](int s) {
       V *st = starts.data() + 19 * s;
       for (int k = 0; k < 9; k++) st[k] = r[k];
       for (int k = 0; k < 3; k++) { st[9 + k] = u[k]; st[12 + k] = w[k]; }
       for (int k = 0; k < 4; k++) st[15 + k] = m[k];
-      V c[4];
-      G.command(s, c);
-      Step<T, L> k;
-      substep<T, L>(in.cst, G.q, G.decay, c, x, r, u, w, m, a, k);
-    }
+    }, before_renorm);
     V gx[3], gr[9], gu[3], gw[3], gm[4], ga[3], gb[4] = {}, gf[4] = {};
     for (int l = 0; l < L; l++) {
       const T *gi = grad + NS * (i0 + (l < nl ? l : 0));
