@@ -138,3 +138,33 @@ def test_inductor_compiled_interval_blocks_give_the_eager_values_and_gradients(p
     for x, y in zip(got, ref):
         torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
     torch._dynamo.reset()
+
+
+def test_inductor_compiled_segments_with_the_grad_options_give_the_eager_gradients(params64):
+    """Two segments of an interval (a fixed command delay), the torch code compiled by inductor with
+    ``full.GRAD_COMPILE_OPTIONS`` (as the stepper compiles grad=full): the eager values and
+    gradients in float64. Torch 2.13's inductor, reusing buffers around the regions' backward, gave
+    wrong gradients through the first segment here (docs/benchmarks.md, session 25)."""
+    import torch
+
+    from test_dynamics import _block_case
+
+    from quadtorch.dynamics import QuadState, native
+    from quadtorch.dynamics.full import GRAD_COMPILE_OPTIONS, full_interval_segments
+
+    s, before, after, _, ts, ds, Ps, ext = _block_case(params64)
+
+    def outputs(fn):
+        leaves = [t.clone().requires_grad_(True) for t in (s.p, s.R, s.v, s.omega, s.motor, before, after)]
+        end, _ = fn(QuadState(*leaves[:5], s.acc), torch.stack(leaves[5:], 1), (10, 10), ts, ds, Ps, 0.001, ext,
+                    keep_starts=False)
+        loss = sum((o * torch.linspace(0.5, 1.5, o.numel(), dtype=o.dtype).reshape(o.shape)).sum() for o in end[:5])
+        return [o.detach() for o in end] + list(torch.autograd.grad(loss, leaves))
+
+    with native.using("off"):
+        ref = outputs(full_interval_segments)
+        torch._dynamo.reset()
+        got = outputs(torch.compile(full_interval_segments, fullgraph=True, options=GRAD_COMPILE_OPTIONS))
+    for x, y in zip(got, ref):
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
+    torch._dynamo.reset()

@@ -8,6 +8,7 @@ import torch
 from torch.utils._pytree import tree_flatten
 
 from conftest import ds_project_ref, huber_ref, load_group, make_task, reward_rate_ref, rot_z, world_to_camera_ref
+from quadtorch.dynamics import native
 from quadtorch.errors import ConfigError, NonFiniteError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverReward, HoverTask, huber_norm
@@ -820,6 +821,22 @@ def test_compiled_window_agrees_with_single_steps(grad):
         torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-6)
 
 
+@pytest.mark.slow
+def test_compiled_window_differentiates_the_full_models_torch_code_as_eager_steps():
+    """``grad=full`` through the full model's torch code (``native=false``; CUDA always), compiled
+    by inductor (about two minutes here): the per-step window's returns and gradients are the eager
+    ones to rounding. With inductor's buffer reuse, its plan for the integration steps' region
+    backward gave NaN gradients here (the stepper compiles grad=full without it)."""
+    with native.using("off"):
+        eager, policy, stepper, start, cost = _window_case(compile=False, grad="full")
+        compiled, _, cstepper, cstart, _ = _window_case(compile=True, grad="full")
+        _, want = stepper.window(start, 8, eager.generator, policy, "full", cost, one_call=False)
+        _, got = cstepper.window(cstart, 8, compiled.generator, policy, "full", cost, one_call=False)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    for a, b in zip(_window_grads(policy, got), _window_grads(policy, want)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
 def test_compiled_window_step_compiles_once_and_agrees_with_eager_steps():
     """BPTT's default window (``one_call=False``): compiled, each step is one graph with the policy
     inside, compiled once for the whole window (its start has a later step's grad flags, its return
@@ -850,6 +867,9 @@ def test_window_refuses_bad_arguments_and_names_a_non_finite_action():
         return torch.where(torch.arange(4).unsqueeze(-1) == 2, float("nan"), u)
     with pytest.raises(NonFiniteError, match=r"environments \[2\]"):
         stepper.window(start, 3, env.generator, broken, "simple")
+    # compiled as one call, grad=full needs the kernel's backward: refused before anything compiles
+    with native.using("off"), pytest.raises(ValueError, match="one_call: .* needs the C\\+\\+ kernel's backward"):
+        Stepper(env.task, compile=True).window(start, 3, env.generator, policy, "full")
 
 
 def test_rollout_refuses_bad_arguments_and_names_a_non_finite_action():

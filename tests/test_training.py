@@ -168,6 +168,16 @@ def test_bad_values_fail_at_start_naming_the_key(tmp_path, override, key):
     assert str(e.value).startswith(key), str(e.value)
 
 
+@pytest.mark.parametrize("grad", ["algo.grad=full", "algo.grad_full_from=3"])
+def test_block_loop_with_full_gradients_through_the_torch_code_fails_at_start(tmp_path, grad):
+    """algo.loop=block compiled with grad=full (from the start or later) needs the C++ kernel's
+    backward: with native=false (or off the CPU) it is refused before training, naming the key."""
+    from quadtorch.dynamics import native
+    with native.using(native.mode()), pytest.raises(ConfigError) as e:
+        Run(_cfg("compile=true", "native=false", "algo.loop=block", grad), tmp_path).train()
+    assert str(e.value).startswith("algo.loop: block: a compiled one-call window with grad=full"), str(e.value)
+
+
 def test_unknown_key_fails_in_train_py(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "train.py"), "no_such_key=1", f"hydra.run.dir={tmp_path}"],
                        capture_output=True, text=True, cwd=tmp_path, timeout=120)

@@ -12,7 +12,7 @@ from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state
-from quadtorch.tasks.runner import Stepper, episode_generator, later_step_flags, with_requires_grad
+from quadtorch.tasks.runner import Stepper, episode_generator, later_step_flags, one_call_refusal, with_requires_grad
 
 
 def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key: str = "algo.lr_schedule"):
@@ -79,6 +79,10 @@ class BPTT:
         self.loop = a.get("loop", "step")
         if self.loop not in ("step", "block"):
             raise ConfigError("algo.loop", f"must be 'step' or 'block', got {self.loop!r}")
+        if self.loop == "block" and cfg.compile:
+            for grad in {a.grad, "full" if self.full_from is not None else a.grad}:
+                if (why := one_call_refusal(task, grad)) is not None:
+                    raise ConfigError("algo.loop", f"block: {why}")
         self.grad_clip = None if a.get("grad_clip") is None else float(a.grad_clip)
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ConfigError("algo.grad_clip", f"must be positive or null, got {self.grad_clip}")

@@ -251,6 +251,13 @@ def _steps_split(x: tuple, mid: tuple | None, rel: Tensor, before: tuple, after:
 _steps_region = torch.compiler.nested_compile_region(_steps)
 _steps_split_region = torch.compiler.nested_compile_region(_steps_split)
 
+# Inductor's options for a compiled graph that differentiates through the regions above (grad=full
+# on the torch code: CUDA, or native=false): torch 2.13's inductor misplans the buffers of a
+# region's backward where it reuses them or writes in place, and such a graph gave wrong gradients
+# (NaN in training; docs/benchmarks.md, "Levers measured in session 25").
+# ``torch.compile(fn, options=GRAD_COMPILE_OPTIONS)``; quadtorch's Stepper passes them for grad=full.
+GRAD_COMPILE_OPTIONS = {"allow_buffer_reuse": False, "inplace_buffers": False}
+
 
 class _CanonicalGrad(torch.autograd.Function):
     """The identity whose backward gives its gradients one memory layout (fresh, contiguous).

@@ -24,6 +24,8 @@ from torch import Tensor
 from torch._higher_order_ops.while_loop import while_loop
 from torch.utils._pytree import tree_flatten, tree_unflatten
 
+from quadtorch.dynamics import native
+from quadtorch.dynamics.full import GRAD_COMPILE_OPTIONS
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import NonFiniteError
 from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, copy_state, detach_state, map_state, merge_states
@@ -105,6 +107,18 @@ def later_step_flags(task: HoverTask, state: TaskState, policy: Callable[[Tensor
 # and compiles faster (docs/benchmarks.md, "Levers measured in session 20")
 _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 
+
+def _step_options(device: torch.device, grad: str | None) -> dict | None:
+    """Inductor options of a compiled step or window on ``device`` with gradient mode ``grad``: a
+    graph of grad=full may differentiate through the full model's torch code, so it compiles with
+    ``full.GRAD_COMPILE_OPTIONS`` (no buffer reuse, no in-place writes; as fast with the kernel's backward:
+    docs/benchmarks.md, "Levers measured in session 25")."""
+    options = dict(_CPU_STEP_OPTIONS) if device.type == "cpu" else {}
+    if grad == "full":
+        options.update(GRAD_COMPILE_OPTIONS)
+    return options or None
+
+
 # the one-call loops on the CPU: a matrix product of at most this many rows (the policy's layers at
 # small batches) becomes inductor's own fused multiply-and-sum loop (torch's ``decompose_mm_pass``)
 # instead of a BLAS call, whose small-product path runs far below memory speed there; at more rows
@@ -112,10 +126,12 @@ _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 _CPU_SMALL_PRODUCT_ROWS = 4
 
 
-def _loop_options(device: torch.device, **cpu_options) -> dict | None:
-    """Inductor options of a one-call loop on ``device`` (``None`` off the CPU: the defaults)."""
+def _loop_options(device: torch.device, grad: str | None = None, **cpu_options) -> dict | None:
+    """Inductor options of a one-call loop on ``device`` with gradient mode ``grad`` (off the CPU:
+    the defaults, but for grad=full's)."""
+    region = GRAD_COMPILE_OPTIONS if grad == "full" else {}
     if device.type != "cpu":
-        return None
+        return dict(region) or None
     try:     # torch 2.13 reads the pass's threshold from its module, not from the options: set it there
         from torch._inductor.fx_passes import decompose_mem_bound_mm as pass_module
         if hasattr(pass_module, "cpu_max_first_dimension_decomposition"):
@@ -124,8 +140,19 @@ def _loop_options(device: torch.device, **cpu_options) -> dict | None:
     except ImportError:      # a torch without the pass ignores the option
         pass
     # the threshold in the options is what the compile cache's key sees
-    return {**cpu_options, "post_grad_fusion_options": {
+    return {**cpu_options, **region, "post_grad_fusion_options": {
         "decompose_mm_pass": {"cpu_max_first_dimension_decomposition": _CPU_SMALL_PRODUCT_ROWS}}}
+
+
+def one_call_refusal(task: HoverTask, grad: str) -> str | None:
+    """Why a compiled one-call BPTT window (:meth:`Stepper.window`) of gradient mode ``grad`` cannot
+    run on ``task``, ``None`` where it can: with grad=full through the full model's torch code (off
+    the CPU, or ``native=false``) torch 2.13's inductor fails to compile the loop ("both a fallback
+    and a decomp for same op: aten.clamp.default")."""
+    if grad == "full" and not native.runs_on(task.device, task.dtype):
+        return ("a compiled one-call window with grad=full needs the C++ kernel's backward (the CPU, float32/64, "
+                "native auto or true): use one call per step (algo.loop=step)")
+    return None
 
 
 class Stepper:
@@ -148,14 +175,26 @@ class Stepper:
         self.compiled = bool(compile)
         if self.compiled:
             raise_recompile_limit()
-            options = _CPU_STEP_OPTIONS if task.device.type == "cpu" else None
-            self._core = torch.compile(task.step_core, dynamic=dynamic, options=options)
-        else:
-            self._core = task.step_core
         self._dynamic = dynamic
-        self._block = None                    # the compiled rollout loop, built at its first call
-        self._windows: dict = {}              # the compiled BPTT windows, per (grad, cost or not)
-        self._window_step_compiled = None     # a window's step with the policy inside, compiled at its first call
+        # the compiled functions, each built at its first call: the step core and a window's step
+        # (the policy inside), one per kind of inductor options (_compiled); the rollout loop; the
+        # BPTT window loops per (grad, cost or not)
+        self._compiles: dict = {}
+        self._by_grad: dict = {}
+        self._block = None
+        self._windows: dict = {}
+
+    def _compiled(self, fn: Callable, grad: str | None) -> Callable:
+        """``fn`` (a method of the task or of this stepper) compiled with the step options of gradient
+        mode ``grad``: one ``torch.compile`` per kind of options, in which dynamo traces each grad
+        mode's variant."""
+        if (compiled := self._by_grad.get((fn.__name__, grad))) is None:
+            options = _step_options(self.task.device, grad)
+            key = (fn.__name__, tuple(sorted((options or {}).items())))
+            if key not in self._compiles:
+                self._compiles[key] = torch.compile(fn, dynamic=self._dynamic, options=options)
+            compiled = self._by_grad[(fn.__name__, grad)] = self._compiles[key]
+        return compiled
 
     def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         return self.task.reset(generator, n, init)
@@ -163,7 +202,10 @@ class Stepper:
     def step(self, state: TaskState, action: Tensor, generator: torch.Generator | None = None,
              grad: str | None = None, auto_reset: bool | None = None, init: str | None = None
              ) -> tuple[TaskState, StepOutput]:
-        return self.task.step(state, action, generator, grad, auto_reset, init, core=self._core)
+        core = self.task.step_core
+        if self.compiled:
+            core = self._compiled(core, self.task.grad if grad is None else grad)
+        return self.task.step(state, action, generator, grad, auto_reset, init, core=core)
 
     def rollout(self, state: TaskState, steps: int, generator: torch.Generator,
                 policy: Callable[[Tensor], Tensor] | None = None, action: Tensor | None = None
@@ -236,10 +278,7 @@ class Stepper:
         if grad not in DIFFERENTIABLE_MODES:
             raise ValueError(f"grad: a window needs simulator gradients, one of {DIFFERENTIABLE_MODES}, got {grad!r}")
         if not (self.compiled and one_call):
-            if self.compiled and self._window_step_compiled is None:
-                self._window_step_compiled = torch.compile(self._window_step, dynamic=self._dynamic,
-                                                           options=_CPU_STEP_OPTIONS if task.device.type == "cpu" else None)
-            step = self._window_step_compiled if self.compiled else self._window_step
+            step = self._compiled(self._window_step, grad) if self.compiled else self._window_step
             obs = task.observe(state)
             # compiled, the return starts as a zero that requires grad, as every later step's does:
             # dynamo guards on the flag, and a second variant would compile the step again
@@ -252,6 +291,8 @@ class Stepper:
                                                    policy, grad, cost)
             self._refuse_non_finite(bad)
             return state, ret
+        if (why := one_call_refusal(task, grad)) is not None:
+            raise ValueError(f"one_call: {why}")
         draws = self._draws(n, steps, generator)
         # one memory layout for every start (a fresh state or the last window's, whose empty fields,
         # such as the hover task's reference [N, 0], come back with other strides): the compiled
@@ -260,7 +301,7 @@ class Stepper:
         key = (grad, cost is not None)
         if key not in self._windows:
             self._windows[key] = torch.compile(self._window_loop, dynamic=self._dynamic,
-                                               options=_loop_options(task.device))
+                                               options=_loop_options(task.device, grad))
         # the loop's count is a data-dependent size of the stored carries, which inductor compiles
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):

@@ -176,6 +176,14 @@ def _library(required: bool = False):
         return _lib or None
 
 
+def runs_on(device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether the kernel (and its backward) runs on tensors of ``device`` and ``dtype``: enabled,
+    the CPU, float32/64, and built (building it now where it has not been)."""
+    if _mode == "off" or device.type != "cpu" or dtype not in (torch.float32, torch.float64):
+        return False
+    return _library(required=_mode == "on") is not None
+
+
 def _usable(tensors: tuple, graph: bool) -> bool:
     """Enabled, CPU tensors of float32/64, a graph through them or not as asked, and built."""
     t = tensors[0]
