@@ -229,3 +229,15 @@ def test_compare_options_times_two_compiles_of_a_loop_in_turns(capsys):
     assert row["max_return_diff"] < 1e-5
     assert row["decomposed_products"] == [0, 2]          # the two layers of B
     assert "rollout 3 envs: A " in capsys.readouterr().out
+
+
+def test_compare_options_times_the_per_step_window_of_a_gradient_mode(capsys):
+    """``--loop step-window``: the BPTT window as one compiled call per step (algo.loop=step) of
+    ``--grad``; A with the stepper's CPU options spelled out, B the stepper's own: the same returns."""
+    from quadtorch.bench.compare_options import main
+
+    (row,) = main(["--loop", "step-window", "--grad", "lagged", "--envs", "2", "--steps", "3", "--rounds", "1",
+                   "--per-round", "1", "--hidden", "16", "--a", '{"cpp.simdlen": 1}', "--b", "default"])
+    assert row["grad"] == "lagged" and row["a_steps_per_s"] > 0 and row["b_steps_per_s"] > 0
+    assert row["max_return_diff"] < 1e-5
+    assert "step-window (lagged) 2 envs: A " in capsys.readouterr().out

@@ -9,9 +9,14 @@ seed) and their own compile of the loop; rounds alternate between them::
 
 ``default`` leaves the loop to the :class:`~quadtorch.tasks.runner.Stepper`, compiled with its own options.
 ``--loop``: ``rollout`` (the policy in the loop, no gradients: ``Stepper.rollout``), ``sim`` (the
-same with the hover command) or ``window`` (a BPTT window with the simple surrogate, forward and
-backward: ``Stepper.window``), each call timed as ``sim_speed`` times it (the reset included).
-Prints steps/s of each, ``B / A``, and the largest difference of their returns.
+same with the hover command), ``window`` (a BPTT window of gradient mode ``--grad``, forward and
+backward, as one call: ``Stepper.window``, ``algo.loop=block``) or ``step-window`` (the same window
+as one compiled call per step, what ``algo.loop=step`` trains), each call timed as ``sim_speed``
+times it (the reset included). Prints steps/s of each, ``B / A``, and the largest difference of
+their returns::
+
+    python -m quadtorch.bench.compare_options --loop step-window --grad full --envs 1,10 \
+        --a '{"cpp.simdlen": 1}' --b default
 """
 from __future__ import annotations
 
@@ -23,6 +28,7 @@ import time
 import torch
 
 from quadtorch.bench.sim_speed import make_rollout, make_task
+from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.policies import MLPPolicy
 
 
@@ -31,10 +37,10 @@ def _options(text: str) -> dict | None | str:
     return "default" if text == "default" else json.loads(text)
 
 
-def _variant(loop: str, envs: int, options: dict | None | str, hidden: list[int], steps: int):
+def _variant(loop: str, envs: int, options: dict | None | str, hidden: list[int], steps: int, grad: str):
     """A task, its policy and one timed call of the loop compiled with ``options``: the call that
     ``sim_speed`` times (``make_rollout``), so the reset is inside."""
-    mode = {"rollout": "rollout", "sim": "sim", "window": "simple"}[loop]
+    mode = {"rollout": "rollout", "sim": "sim"}.get(loop, grad)
     task = make_task(envs, mode, torch.device("cpu"), torch.float32, True)
     torch.manual_seed(0)
     policy = MLPPolicy(task.obs_dim, hidden, task.u_hover) if loop != "sim" else None
@@ -42,9 +48,12 @@ def _variant(loop: str, envs: int, options: dict | None | str, hidden: list[int]
     if options != "default":       # in place of the loop the stepper would compile at its first call
         if loop == "window":
             stepper._windows[(mode, False)] = torch.compile(stepper._window_loop, dynamic=False, options=options)
+        elif loop == "step-window":
+            stepper._by_grad[("_window_step", mode)] = torch.compile(stepper._window_step, dynamic=False,
+                                                                    options=options)
         else:
             stepper._block = torch.compile(stepper._rollout_block, dynamic=False, options=options)
-    rollout = make_rollout(task, policy, mode, steps, "block")
+    rollout = make_rollout(task, policy, mode, steps, "step" if loop == "step-window" else "block")
 
     def once() -> tuple[float, torch.Tensor]:
         start = time.perf_counter()
@@ -61,7 +70,8 @@ def _decomposed() -> int:
 
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--loop", choices=("rollout", "sim", "window"), default="rollout")
+    ap.add_argument("--loop", choices=("rollout", "sim", "window", "step-window"), default="rollout")
+    ap.add_argument("--grad", choices=DIFFERENTIABLE_MODES, default="simple", help="the windows' gradient mode")
     ap.add_argument("--envs", default="1", help="comma-separated batch sizes")
     ap.add_argument("--a", default="default", help="inductor options of A: JSON, or 'default'")
     ap.add_argument("--b", default="default", help="inductor options of B: JSON, or 'default'")
@@ -73,8 +83,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     hidden = [int(h) for h in args.hidden.split(",")]
     rows = []
     for envs in [int(e) for e in args.envs.split(",")]:
-        a = _variant(args.loop, envs, _options(args.a), hidden, args.steps)
-        b = _variant(args.loop, envs, _options(args.b), hidden, args.steps)
+        a = _variant(args.loop, envs, _options(args.a), hidden, args.steps, args.grad)
+        b = _variant(args.loop, envs, _options(args.b), hidden, args.steps, args.grad)
         warm, decomposed = [], []
         for variant in (a, b):                   # the compiles, and the products inductor decomposed in each
             before = _decomposed()
@@ -86,11 +96,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for variant, out in ((a, times[0]), (b, times[1])):
                 out.extend(variant()[0] for _ in range(args.per_round))
         ta, tb = statistics.median(times[0]), statistics.median(times[1])
-        row = {"loop": args.loop, "envs": envs, "a_steps_per_s": envs * args.steps / ta,
+        row = {"loop": args.loop, "grad": args.grad, "envs": envs, "a_steps_per_s": envs * args.steps / ta,
                "b_steps_per_s": envs * args.steps / tb, "b_over_a": ta / tb, "warmup_s": warm,
                "decomposed_products": decomposed, "max_return_diff": diff}
         rows.append(row)
-        print(f"{args.loop} {envs} envs: A {row['a_steps_per_s']:,.0f} steps/s, B {row['b_steps_per_s']:,.0f}, "
+        what = args.loop if "window" not in args.loop else f"{args.loop} ({args.grad})"
+        print(f"{what} {envs} envs: A {row['a_steps_per_s']:,.0f} steps/s, B {row['b_steps_per_s']:,.0f}, "
               f"B / A {row['b_over_a']:.2f} (warm-ups {warm[0]:.1f} / {warm[1]:.1f} s, the second compile shares "
               f"the first's caches; products decomposed {decomposed[0]} / {decomposed[1]}; largest return difference "
               f"{diff:.2e})", flush=True)
