@@ -233,11 +233,15 @@ def test_compare_options_times_two_compiles_of_a_loop_in_turns(capsys):
 
 def test_compare_options_times_the_per_step_window_of_a_gradient_mode(capsys):
     """``--loop step-window``: the BPTT window as one compiled call per step (algo.loop=step) of
-    ``--grad``; A with the stepper's CPU options spelled out, B the stepper's own: the same returns."""
-    from quadtorch.bench.compare_options import main
+    ``--grad``; A with the stepper's CPU options spelled out, B the stepper's own: the same returns.
+    A's window step is the one compare_options compiled, not one of the stepper's."""
+    from quadtorch.bench.compare_options import _variant, main
 
     (row,) = main(["--loop", "step-window", "--grad", "lagged", "--envs", "2", "--steps", "3", "--rounds", "1",
                    "--per-round", "1", "--hidden", "16", "--a", '{"cpp.simdlen": 1}', "--b", "default"])
     assert row["grad"] == "lagged" and row["a_steps_per_s"] > 0 and row["b_steps_per_s"] > 0
     assert row["max_return_diff"] < 1e-5
     assert "step-window (lagged) 2 envs: A " in capsys.readouterr().out
+    own, given = (_variant("step-window", 2, options, [16], 3, "lagged") for options in ("default", {"cpp.simdlen": 1}))
+    own(), given()
+    assert [key[0] for key in own.stepper._compiles] == ["_window_step"] and given.stepper._compiles == {}

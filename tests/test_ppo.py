@@ -10,6 +10,7 @@ import torch
 from quadtorch.config import load_config, make_task
 from quadtorch.errors import ConfigError
 from quadtorch.policies import export_policy
+from quadtorch.tasks.runner import TaskEnv
 from quadtorch.training import build_algorithm, build_policy
 
 N, T = 8, 20
@@ -73,11 +74,12 @@ def test_std_floor():
     assert bool((algo.gaussian.std() >= algo.cfg.algo.min_std).all())
 
 
-def test_deterministic_given_seed_and_warmup_changes_nothing():
+def test_deterministic_given_seed_and_warmup_changes_nothing(monkeypatch):
     a = _algo()
     ma = a.train_iteration(0)
     b = _algo()
-    b.batch.stepper.compiled = True  # take the warmup path of compile=true, eagerly (tests never compile)
+    # take the warmup path of compile=true, with the stepper eager (tests never compile)
+    monkeypatch.setattr(TaskEnv, "compiled", property(lambda self: True))
     b.warmup()
     mb = b.train_iteration(0)
     assert ma == mb

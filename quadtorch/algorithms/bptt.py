@@ -79,10 +79,12 @@ class BPTT:
         self.loop = a.get("loop", "step")
         if self.loop not in ("step", "block"):
             raise ConfigError("algo.loop", f"must be 'step' or 'block', got {self.loop!r}")
+        # the gradient modes this run trains with (full too from grad_full_from on)
+        self.modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
         if self.loop == "block" and cfg.compile:
-            for grad in {a.grad, "full" if self.full_from is not None else a.grad}:
+            for grad in self.modes:
                 if (why := one_call_refusal(task, grad)) is not None:
-                    raise ConfigError("algo.loop", f"block: {why}")
+                    raise ConfigError("algo.loop", f"block: {why}: use one call per step (algo.loop=step)")
         self.grad_clip = None if a.get("grad_clip") is None else float(a.grad_clip)
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ConfigError("algo.grad_clip", f"must be positive or null, got {self.grad_clip}")
@@ -145,10 +147,9 @@ class BPTT:
     def warmup(self) -> None:
         """Run the compiled step forward and backward once per gradient mode (no parameter update)."""
         rng = self.generator.get_state()
-        modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
         # a block window is compiled for its length: warm up with the whole window (else two steps)
         steps = self.window if self.loop == "block" else 2
-        for mode in modes:
+        for mode in self.modes:
             ret = self.rollout(steps=steps, grad=mode)
             (-ret.mean()).backward()
             self.optimizer.zero_grad(set_to_none=True)

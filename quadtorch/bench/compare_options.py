@@ -1,4 +1,5 @@
-"""Two sets of inductor options for a one-call loop, compiled in one process and timed in turns.
+"""Two sets of inductor options for a loop (one call, or a BPTT window's per-step graph), compiled in one
+process and timed in turns.
 
 On a machine whose speed wanders from one minute to the next (a shared VM), only variants timed
 side by side compare. ``A`` and ``B`` each get their own task and policy (the same
@@ -59,6 +60,7 @@ def _variant(loop: str, envs: int, options: dict | None | str, hidden: list[int]
         start = time.perf_counter()
         ret = rollout()
         return time.perf_counter() - start, ret
+    once.stepper = stepper          # what compiled it (tests)
     return once
 
 
@@ -96,7 +98,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for variant, out in ((a, times[0]), (b, times[1])):
                 out.extend(variant()[0] for _ in range(args.per_round))
         ta, tb = statistics.median(times[0]), statistics.median(times[1])
-        row = {"loop": args.loop, "grad": args.grad, "envs": envs, "a_steps_per_s": envs * args.steps / ta,
+        row = {"loop": args.loop, "grad": args.grad if "window" in args.loop else None, "envs": envs, "a_steps_per_s": envs * args.steps / ta,
                "b_steps_per_s": envs * args.steps / tb, "b_over_a": ta / tb, "warmup_s": warm,
                "decomposed_products": decomposed, "max_return_diff": diff}
         rows.append(row)

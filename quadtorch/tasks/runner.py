@@ -111,8 +111,8 @@ _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 def _step_options(device: torch.device, grad: str | None) -> dict | None:
     """Inductor options of a compiled step or window on ``device`` with gradient mode ``grad``: a
     graph of grad=full may differentiate through the full model's torch code, so it compiles with
-    ``full.GRAD_COMPILE_OPTIONS`` (no buffer reuse, no in-place writes; as fast with the kernel's backward:
-    docs/benchmarks.md, "Levers measured in session 25")."""
+    ``full.GRAD_COMPILE_OPTIONS`` (no buffer reuse, no in-place writes; with the kernel's backward
+    within a few per cent of the defaults: docs/benchmarks.md, "Levers measured in session 25")."""
     options = dict(_CPU_STEP_OPTIONS) if device.type == "cpu" else {}
     if grad == "full":
         options.update(GRAD_COMPILE_OPTIONS)
@@ -148,10 +148,11 @@ def one_call_refusal(task: HoverTask, grad: str) -> str | None:
     """Why a compiled one-call BPTT window (:meth:`Stepper.window`) of gradient mode ``grad`` cannot
     run on ``task``, ``None`` where it can: with grad=full through the full model's torch code (off
     the CPU, or ``native=false``) torch 2.13's inductor fails to compile the loop ("both a fallback
-    and a decomp for same op: aten.clamp.default")."""
+    and a decomp for same op: aten.clamp.default"). A vehicle parameter that requires grad sends the
+    kernel's interval to the torch code too; no trainer of quadtorch does that."""
     if grad == "full" and not native.runs_on(task.device, task.dtype):
         return ("a compiled one-call window with grad=full needs the C++ kernel's backward (the CPU, float32/64, "
-                "native auto or true): use one call per step (algo.loop=step)")
+                "native auto or true, the kernel built)")
     return None
 
 
@@ -177,8 +178,9 @@ class Stepper:
             raise_recompile_limit()
         self._dynamic = dynamic
         # the compiled functions, each built at its first call: the step core and a window's step
-        # (the policy inside), one per kind of inductor options (_compiled); the rollout loop; the
-        # BPTT window loops per (grad, cost or not)
+        # (the policy inside), one torch.compile per (function, inductor options) in _compiles, found
+        # through _by_grad per (function, grad mode) (_compiled); the rollout loop; the BPTT window
+        # loops per (grad, cost or not)
         self._compiles: dict = {}
         self._by_grad: dict = {}
         self._block = None
@@ -270,7 +272,8 @@ class Stepper:
         carry and recomputes the step's graph in the backward), the random numbers drawn before the
         loop as :meth:`rollout` draws them. Pass ``state`` with the ``requires_grad`` flags a step's
         output has (:func:`with_requires_grad`): every step then runs one compiled variant. A
-        non-finite action is refused after the window, naming its environments."""
+        non-finite action is refused after the window, naming its environments; a compiled one-call
+        window that cannot compile (:func:`one_call_refusal`) is refused before it starts."""
         task = self.task
         n, steps = state.t.shape[0], int(steps)
         if steps < 1:
@@ -292,7 +295,7 @@ class Stepper:
             self._refuse_non_finite(bad)
             return state, ret
         if (why := one_call_refusal(task, grad)) is not None:
-            raise ValueError(f"one_call: {why}")
+            raise ValueError(f"one_call: {why}: use one call per step (one_call=False)")
         draws = self._draws(n, steps, generator)
         # one memory layout for every start (a fresh state or the last window's, whose empty fields,
         # such as the hover task's reference [N, 0], come back with other strides): the compiled

@@ -176,18 +176,20 @@ def _library(required: bool = False):
         return _lib or None
 
 
+def _enabled(device: torch.device, dtype: torch.dtype) -> bool:
+    return _mode != "off" and device.type == "cpu" and dtype in (torch.float32, torch.float64)
+
+
 def runs_on(device: torch.device, dtype: torch.dtype) -> bool:
     """Whether the kernel (and its backward) runs on tensors of ``device`` and ``dtype``: enabled,
     the CPU, float32/64, and built (building it now where it has not been)."""
-    if _mode == "off" or device.type != "cpu" or dtype not in (torch.float32, torch.float64):
-        return False
-    return _library(required=_mode == "on") is not None
+    return _enabled(device, dtype) and _library(required=_mode == "on") is not None
 
 
 def _usable(tensors: tuple, graph: bool) -> bool:
     """Enabled, CPU tensors of float32/64, a graph through them or not as asked, and built."""
     t = tensors[0]
-    if _mode == "off" or t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
+    if not _enabled(t.device, t.dtype):
         return False
     if graph != (torch.is_grad_enabled() and any(x.requires_grad for x in tensors if isinstance(x, Tensor))):
         return False
