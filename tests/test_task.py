@@ -809,7 +809,7 @@ def test_window_loop_gives_the_returns_and_gradients_of_single_steps(grad):
 @pytest.mark.slow
 @pytest.mark.parametrize("grad", ["simple", "full"])
 def test_compiled_window_agrees_with_single_steps(grad):
-    """Compiled (inductor, about a minute here), the window's returns and gradients are those of
+    """Compiled (inductor), the window's returns and gradients are those of
     single steps to rounding; with ``full`` through the C++ kernel's backward, whose gradients the
     loop's backward carries from step to step."""
     eager, policy, stepper, start, cost = _window_case(compile=False, grad=grad)
@@ -824,9 +824,10 @@ def test_compiled_window_agrees_with_single_steps(grad):
 @pytest.mark.slow
 def test_compiled_window_differentiates_the_full_models_torch_code_as_eager_steps():
     """``grad=full`` through the full model's torch code (``native=false``; CUDA always), compiled
-    by inductor (about two minutes here): the per-step window's returns and gradients are the eager
-    ones to rounding. With inductor's buffer reuse, its plan for the integration steps' region
-    backward gave NaN gradients here (the stepper compiles grad=full without it)."""
+    by inductor (slow: the full model's backward): the per-step window's returns and gradients are
+    the eager ones to rounding. With inductor's buffer reuse and in-place writes, its plan for the
+    integration steps' region backward gave NaN gradients here (the stepper compiles grad=full
+    without them, full.GRAD_COMPILE_OPTIONS)."""
     with native.using("off"):
         eager, policy, stepper, start, cost = _window_case(compile=False, grad="full")
         compiled, _, cstepper, cstart, _ = _window_case(compile=True, grad="full")

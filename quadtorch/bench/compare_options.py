@@ -98,7 +98,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for variant, out in ((a, times[0]), (b, times[1])):
                 out.extend(variant()[0] for _ in range(args.per_round))
         ta, tb = statistics.median(times[0]), statistics.median(times[1])
-        row = {"loop": args.loop, "grad": args.grad if "window" in args.loop else None, "envs": envs, "a_steps_per_s": envs * args.steps / ta,
+        row = {"loop": args.loop, "grad": args.grad if "window" in args.loop else None, "envs": envs,
+               "a_steps_per_s": envs * args.steps / ta,
                "b_steps_per_s": envs * args.steps / tb, "b_over_a": ta / tb, "warmup_s": warm,
                "decomposed_products": decomposed, "max_return_diff": diff}
         rows.append(row)

@@ -111,8 +111,8 @@ _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 def _step_options(device: torch.device, grad: str | None) -> dict | None:
     """Inductor options of a compiled step or window on ``device`` with gradient mode ``grad``: a
     graph of grad=full may differentiate through the full model's torch code, so it compiles with
-    ``full.GRAD_COMPILE_OPTIONS`` (no buffer reuse, no in-place writes; with the kernel's backward
-    within a few per cent of the defaults: docs/benchmarks.md, "Levers measured in session 25")."""
+    ``full.GRAD_COMPILE_OPTIONS`` (no buffer reuse, no in-place writes; their cost where the kernel's
+    backward runs: docs/benchmarks.md, "Levers measured in session 25")."""
     options = dict(_CPU_STEP_OPTIONS) if device.type == "cpu" else {}
     if grad == "full":
         options.update(GRAD_COMPILE_OPTIONS)
