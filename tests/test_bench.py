@@ -238,7 +238,8 @@ def test_compare_options_times_the_per_step_window_of_a_gradient_mode(capsys):
     from quadtorch.bench.compare_options import _variant, main
 
     (row,) = main(["--loop", "step-window", "--grad", "lagged", "--envs", "2", "--steps", "3", "--rounds", "1",
-                   "--per-round", "1", "--hidden", "16", "--a", '{"cpp.simdlen": 1}', "--b", "default"])
+                   "--per-round", "1", "--hidden", "16", "--a", '{"cpp.simdlen": 1, "size_asserts": false}',
+                   "--b", "default"])
     assert row["grad"] == "lagged" and row["a_steps_per_s"] > 0 and row["b_steps_per_s"] > 0
     assert row["max_return_diff"] < 1e-5
     assert "step-window (lagged) 2 envs: A " in capsys.readouterr().out

@@ -106,17 +106,24 @@ def later_step_flags(task: HoverTask, state: TaskState, policy: Callable[[Tensor
 # axis, here the state's 3- and 4-element ones, as masked 8-lane loops; scalar code runs as fast
 # and compiles faster (docs/benchmarks.md, "Levers measured in session 20")
 _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
+# inductor options of every graph the stepper compiles: no size and stride assertion per tensor in
+# each call of the graph's Python wrapper (about 70 in a step), a fixed cost that is much of a call at
+# small batches (docs/benchmarks.md, "Levers measured in session 26"). Dynamo's guards check the
+# inputs' sizes and strides already; what the assertions check besides is that the kernel's op
+# returns the layout its fake promises, which tests/test_native.py and the compiled-against-eager
+# tests hold
+_WRAPPER_OPTIONS = {"size_asserts": False}
 
 
-def _step_options(device: torch.device, grad: str | None) -> dict | None:
+def _step_options(device: torch.device, grad: str | None) -> dict:
     """Inductor options of a compiled step or window on ``device`` with gradient mode ``grad``: a
     graph of grad=full may differentiate through the full model's torch code, so it compiles with
     ``full.GRAD_COMPILE_OPTIONS`` (no buffer reuse, no in-place writes; their cost where the kernel's
     backward runs: docs/benchmarks.md, "Levers measured in session 25")."""
-    options = dict(_CPU_STEP_OPTIONS) if device.type == "cpu" else {}
+    options = {**_WRAPPER_OPTIONS, **(_CPU_STEP_OPTIONS if device.type == "cpu" else {})}
     if grad == "full":
         options.update(GRAD_COMPILE_OPTIONS)
-    return options or None
+    return options
 
 
 # the one-call loops on the CPU: a matrix product of at most this many rows (the policy's layers at
@@ -126,12 +133,12 @@ def _step_options(device: torch.device, grad: str | None) -> dict | None:
 _CPU_SMALL_PRODUCT_ROWS = 4
 
 
-def _loop_options(device: torch.device, grad: str | None = None, **cpu_options) -> dict | None:
+def _loop_options(device: torch.device, grad: str | None = None, **cpu_options) -> dict:
     """Inductor options of a one-call loop on ``device`` with gradient mode ``grad`` (off the CPU:
-    the defaults, but for grad=full's)."""
-    region = GRAD_COMPILE_OPTIONS if grad == "full" else {}
+    the defaults, but for the wrapper's and grad=full's)."""
+    region = {**_WRAPPER_OPTIONS, **(GRAD_COMPILE_OPTIONS if grad == "full" else {})}
     if device.type != "cpu":
-        return dict(region) or None
+        return region
     try:     # torch 2.13 reads the pass's threshold from its module, not from the options: set it there
         from torch._inductor.fx_passes import decompose_mem_bound_mm as pass_module
         if hasattr(pass_module, "cpu_max_first_dimension_decomposition"):
@@ -192,7 +199,7 @@ class Stepper:
         mode's variant."""
         if (compiled := self._by_grad.get((fn.__name__, grad))) is None:
             options = _step_options(self.task.device, grad)
-            key = (fn.__name__, tuple(sorted((options or {}).items())))
+            key = (fn.__name__, tuple(sorted(options.items())))
             if key not in self._compiles:
                 self._compiles[key] = torch.compile(fn, dynamic=self._dynamic, options=options)
             compiled = self._by_grad[(fn.__name__, grad)] = self._compiles[key]
