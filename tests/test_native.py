@@ -321,3 +321,99 @@ def test_modes_are_checked_and_a_missing_compiler_falls_back(monkeypatch, tmp_pa
     with pytest.raises(RuntimeError, match="native=on"):
         native.use("on")
     assert native.mode() == "auto"
+
+
+_BACKGROUND_BUILD = r'''
+import os, sys, tempfile, threading, time, warnings
+import torch
+from quadtorch.config import as_container, group_config
+from quadtorch.dynamics import QuadrotorParams, QuadState, native
+from quadtorch.dynamics.full import full_interval
+
+fail = sys.argv[1] == "fail"
+traced, waits = threading.Event(), []
+build = native._build
+
+built = native._build()                 # the cached library (built by the test process)
+os.environ["QUADTORCH_CACHE_DIR"] = tempfile.mkdtemp()      # a fresh machine's cache: a build is needed
+
+
+def slow_build():                      # the build ends only once the graph is traced, and a while after
+    traced.wait(60)
+    time.sleep(0.5)
+    if fail:
+        raise RuntimeError("g++ failed (simulated)")
+    return built
+
+
+native._build = slow_build
+wait = native._wait_for_build
+native._wait_for_build = lambda *a: (waits.append(a[0]), wait(*a))[1]
+graphs = []
+
+def backend(gm, example_inputs):
+    graphs.append([str(n.target) for n in gm.graph.nodes if n.op == "call_function"])
+    traced.set()
+    return gm.forward
+
+P = QuadrotorParams.from_config(as_container(group_config("quadrotor", "example")))
+g = torch.Generator().manual_seed(0)
+s = QuadState(torch.randn(5, 3, generator=g), torch.eye(3).expand(5, 3, 3).clone(), torch.randn(5, 3, generator=g),
+              torch.randn(5, 3, generator=g), P.hover_motor_speed * torch.ones(5, 4), torch.zeros(5, 3))
+before, ones = torch.tensor([9.81, 0.1, -0.2, 0.3]).expand(5, 4).clone(), torch.ones(5, 1)
+f = torch.compile(lambda s, c: full_interval(s, c, 20, ones, ones, P, 0.001), backend=backend, fullgraph=True)
+assert native.prepare(background=True) and native._building()
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    try:
+        got = f(s, before)
+    except RuntimeError as err:
+        print("ERROR", err)
+        sys.exit(0)
+assert any("quadtorch.full_interval" in t for t in graphs[0]), graphs
+assert waits == ["full_interval"], waits          # the first call waited for the build ...
+f(s, before)
+assert waits == ["full_interval"] and len(graphs) == 1    # ... a later one ran the C++ kernel, no recompile
+want = full_interval(s, before, 20, ones, ones, P, 0.001)
+assert all(torch.equal(x, y) for x, y in zip(got, want))
+print("OK")
+'''
+
+
+@pytest.mark.parametrize("outcome", ["built", "fail"])
+def test_a_graph_traced_during_the_background_build_calls_the_op_which_waits_for_it(outcome, tmp_path):
+    """``prepare(background=True)``: a graph traced while the kernel builds calls the op; its first
+    call waits for the build, later calls run the C++ kernel with no recompile, and the values are the
+    eager kernel's. A build that fails after the trace is named by the op's error. In a fresh process
+    (the op's CPU kernel not loaded there yet), the build itself simulated around the cached library."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    res = subprocess.run([sys.executable, "-c", _BACKGROUND_BUILD, outcome], cwd=root, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    if outcome == "built":
+        assert res.stdout.strip().endswith("OK"), res.stdout
+    else:
+        assert "whose build failed after the graph was traced" in res.stdout and "native=false" in res.stdout, \
+            res.stdout
+
+
+@pytest.mark.parametrize("grad", ["simple", "lagged", "full"])
+def test_the_flags_probe_gives_the_kernels_flags_with_the_torch_code(grad):
+    """``later_step_flags`` runs the torch code while a background build is under way
+    (``native.probing``): its flags must be those of the kernel's step, or every window would compile
+    a second variant."""
+    from quadtorch.config import compose_task
+    from quadtorch.policies import MLPPolicy
+    from quadtorch.tasks.runner import later_step_flags
+
+    task = compose_task("hover", "state", num_envs=3, grad=grad)
+    policy = MLPPolicy(task.obs_dim, [8], task.u_hover)
+    state = task.reset(torch.Generator().manual_seed(0))
+    with native.using("on"):
+        kernel = later_step_flags(task, state, policy, grad)
+    with native.using("off"):
+        assert later_step_flags(task, state, policy, grad) == kernel

@@ -43,7 +43,8 @@ class QuadrotorDynamics:
         self.lags = tuple(LagCoefficients.from_params(params, h) for h in schedule.durations)
         self.substeps = sum(schedule.substeps)          # integration steps per control interval
         self.lag_table = LagCoefficients.table(params, schedule.sim_dt, self.substeps)
-        native.prepare()              # the C++ full model is built before any graph that calls it is traced
+        # the C++ full model is built (or being built, in a thread) before any graph that calls it is traced
+        native.prepare(background=True)
 
     def step(self, state: QuadState, commands: Tensor, thrust_scale: Tensor, drag_scale: Tensor,
              grad: GradMode | None = None, external: Tensor | None = None, split: Tensor | None = None,

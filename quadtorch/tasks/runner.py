@@ -95,10 +95,13 @@ def later_step_flags(task: HoverTask, state: TaskState, policy: Callable[[Tensor
                      ) -> tuple[bool, ...]:
     """The ``requires_grad`` flags a step's output has under ``policy`` and gradient mode ``grad``
     (one eager step of one environment of ``state``): what :func:`with_requires_grad` gives a
-    window's start so that all its steps run one compiled variant."""
+    window's start so that all its steps run one compiled variant. While the C++ full model is being
+    built in the background the step runs the torch code (the same flags), so that the window's
+    compile overlaps the build rather than waiting for it."""
     probe = map_state(lambda x: x[:1].detach(), state)
     rng = torch.Generator(device=task.device).manual_seed(0)
-    nxt, _ = task.step(probe, policy(task.observe(probe)), rng, grad, auto_reset=False)
+    with native.probing():
+        nxt, _ = task.step(probe, policy(task.observe(probe)), rng, grad, auto_reset=False)
     return requires_grad_flags(nxt)
 
 

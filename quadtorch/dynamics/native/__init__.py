@@ -18,6 +18,11 @@ which ``torch.compile`` keeps as one opaque call.
 ``use(mode)`` (the configuration's ``native`` key): ``"auto"`` (default) uses the kernel where it
 builds and falls back to the torch code with a warning where it does not, ``"on"`` raises
 instead, ``"off"`` always runs the torch code.
+
+A first build takes seconds (parsing torch's headers). ``prepare(background=True)`` (what the
+dynamics do in ``auto``) runs it in a thread: eager calls wait for it, while graphs that
+``torch.compile`` traces meanwhile already call the op, whose first call waits for the build
+(:func:`_wait_for_build`). So the build overlaps a run's first compile instead of preceding it.
 """
 from __future__ import annotations
 
@@ -58,6 +63,8 @@ _lib = None            # the loaded library, False once building failed
 _ready = False         # _lib loaded (a plain flag: what a traced graph may read)
 _error = ""            # why building failed
 _lock = threading.Lock()
+_builder: threading.Thread | None = None     # the background build of prepare(background=True)
+_probing = threading.local()                 # inside probing(): eager calls do not wait for that build
 
 
 def use(mode: str) -> None:
@@ -129,7 +136,8 @@ def _torch_flags() -> list[str]:
             *(f"-L{p}" for p in libs), *(f"-Wl,-rpath,{p}" for p in libs), "-lc10", "-ltorch_cpu"]
 
 
-def _build() -> Path:
+def _target() -> tuple[str, Path]:
+    """The compiler and the cache path of the library it builds (which may not exist yet)."""
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError("no C++ compiler found (set CXX, or install g++)")
@@ -137,7 +145,11 @@ def _build() -> Path:
     flags = [*FLAGS, *_torch_flags()]
     key = hashlib.sha256(b"\0".join([source, " ".join(flags).encode(), cxx.encode(), _cpu_key().encode(),
                                       torch.__version__.encode()])).hexdigest()
-    out = cache_dir() / f"full_model_{key[:16]}.so"
+    return cxx, cache_dir() / f"full_model_{key[:16]}.so"
+
+
+def _build() -> Path:
+    cxx, out = _target()
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -186,6 +198,19 @@ def runs_on(device: torch.device, dtype: torch.dtype) -> bool:
     return _enabled(device, dtype) and _library(required=_mode == "on") is not None
 
 
+def _building() -> bool:
+    """A background build (``prepare(background=True)``) is under way."""
+    return _builder is not None and _builder.is_alive()
+
+
+@torch._dynamo.assume_constant_result
+def _traceable() -> bool:
+    """Whether a graph traced now may call the op: built, or being built (the op's first call then
+    waits, :func:`_wait_for_build`). Read once per trace, without a guard: a graph traced during the
+    build stays valid after it."""
+    return _ready or _building()
+
+
 def _usable(tensors: tuple, graph: bool) -> bool:
     """Enabled, CPU tensors of float32/64, a graph through them or not as asked, and built."""
     t = tensors[0]
@@ -194,7 +219,9 @@ def _usable(tensors: tuple, graph: bool) -> bool:
     if graph != (torch.is_grad_enabled() and any(x.requires_grad for x in tensors if isinstance(x, Tensor))):
         return False
     if torch.compiler.is_compiling():
-        return _ready              # built by prepare() before tracing: no compiler call inside a graph
+        return _traceable()        # prepare() ran before tracing: no compiler call inside a graph
+    if getattr(_probing, "on", False) and _building():
+        return False
     return _library(required=_mode == "on") is not None
 
 
@@ -210,10 +237,34 @@ def differentiable(*tensors: Tensor) -> bool:
     return _usable(tensors, graph=True)
 
 
-def prepare() -> bool:
-    """Build and load the kernel now (where the mode allows it), so that a compiled graph traced
-    later can call it; whether it is available."""
-    return _mode != "off" and _library(required=_mode == "on") is not None
+def prepare(background: bool = False) -> bool:
+    """Build and load the kernel (where the mode allows it), so that a compiled graph traced later
+    can call it; whether it is available. With ``background`` (in ``auto`` only, where a build is
+    needed) the build runs in a thread and ``True`` means under way: eager calls wait for it, and
+    graphs traced meanwhile call the op (module docstring)."""
+    global _builder
+    if _mode == "off":
+        return False
+    if background and _mode == "auto" and _lib is None and not _building():
+        with contextlib.suppress(RuntimeError):       # no compiler: _library() below says so
+            if not _target()[1].exists():
+                _builder = threading.Thread(target=_library, name="quadtorch-native-build")
+                _builder.start()
+                return True
+    return _library(required=_mode == "on") is not None
+
+
+@contextlib.contextmanager
+def probing():
+    """Eager calls inside the block run the torch code while a background build is under way,
+    instead of waiting for it: for probes whose values are thrown away (a step's ``requires_grad``
+    flags), never for results."""
+    before = getattr(_probing, "on", False)
+    _probing.on = True
+    try:
+        yield
+    finally:
+        _probing.on = before
 
 
 # The op's schema and its fake (for tracing) are defined here; its CPU kernel is full_model.cpp's,
@@ -252,16 +303,41 @@ def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_su
     return p.new_empty((p.shape[0], GRAD_WIDTH))
 
 
+def _wait_for_build(name: str, tensors: tuple) -> None:
+    """Before the C++ library has registered the op's CPU kernel, a call (of a graph traced during
+    the background build) lands here: wait for the build, or say why the op cannot run."""
+    if any(isinstance(x, Tensor) and x.device.type != "cpu" for x in tensors):
+        raise RuntimeError(f"quadtorch::{name}: the C++ full model runs on CPU tensors only")
+    if _library() is None:
+        raise RuntimeError(f"quadtorch::{name}: a compiled graph calls the C++ full model, whose build failed "
+                           f"after the graph was traced ({_error}); set native=false to run the torch code")
+
+
+# Until the library loads, calls of the ops reach these kernels; once it has loaded, its CPU kernels
+# take precedence over them (a backend's own kernel comes before the composite one), so a call runs
+# no Python from then on.
+@torch.library.impl(_LIBRARY, "full_interval", "CompositeExplicitAutograd")
+def _full_interval_before_the_build(*args):
+    _wait_for_build("full_interval", args)
+    return torch.ops.quadtorch.full_interval.default(*args)
+
+
+@torch.library.impl(_LIBRARY, "full_interval_vjp", "CompositeExplicitAutograd")
+def _full_interval_vjp_before_the_build(*args):
+    _wait_for_build("full_interval_vjp", args)
+    return torch.ops.quadtorch.full_interval_vjp.default(*args)
+
+
 def full_interval_op(*args):
-    """``torch.ops.quadtorch.full_interval`` (the C++ library loaded first)."""
-    if not _ready:
+    """``torch.ops.quadtorch.full_interval`` (the C++ library loaded first; while tracing, the fake)."""
+    if not torch.compiler.is_compiling() and not _ready:     # traced: no guard on _ready
         _library(required=True)
     return torch.ops.quadtorch.full_interval(*args)
 
 
 def full_interval_vjp_op(*args):
-    """``torch.ops.quadtorch.full_interval_vjp`` (the C++ library loaded first)."""
-    if not _ready:
+    """``torch.ops.quadtorch.full_interval_vjp`` (the C++ library loaded first; while tracing, the fake)."""
+    if not torch.compiler.is_compiling() and not _ready:     # traced: no guard on _ready
         _library(required=True)
     return torch.ops.quadtorch.full_interval_vjp(*args)
 
