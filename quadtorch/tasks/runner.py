@@ -109,6 +109,11 @@ def later_step_flags(task: HoverTask, state: TaskState, policy: Callable[[Tensor
 # axis, here the state's 3- and 4-element ones, as masked 8-lane loops; scalar code runs as fast
 # and compiles faster (docs/benchmarks.md, "Levers measured in session 20")
 _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
+# inductor options of every graph on the CPU: the vector instruction sets are those the CPU reports
+# (cpuid), without inductor's check builds of ATen's vector headers for each of them, which took about
+# 13 s of a first compile in a fresh cache (docs/benchmarks.md, "Levers measured in session 26"). A
+# compiler that could not build them would fail the kernels' build, loudly, not give other values
+_CPU_OPTIONS = {"cpp.vec_isa_ok": True}
 # inductor options of every graph the stepper compiles: no size and stride assertion per tensor in
 # each call of the graph's Python wrapper (about 70 in a step), a fixed cost that is much of a call at
 # small batches (docs/benchmarks.md, "Levers measured in session 26"). Dynamo's guards check the
@@ -123,7 +128,7 @@ def _step_options(device: torch.device, grad: str | None) -> dict:
     graph of grad=full may differentiate through the full model's torch code, so it compiles with
     ``full.GRAD_COMPILE_OPTIONS`` (no buffer reuse, no in-place writes; their cost where the kernel's
     backward runs: docs/benchmarks.md, "Levers measured in session 25")."""
-    options = {**_WRAPPER_OPTIONS, **(_CPU_STEP_OPTIONS if device.type == "cpu" else {})}
+    options = {**_WRAPPER_OPTIONS, **({**_CPU_OPTIONS, **_CPU_STEP_OPTIONS} if device.type == "cpu" else {})}
     if grad == "full":
         options.update(GRAD_COMPILE_OPTIONS)
     return options
@@ -150,7 +155,7 @@ def _loop_options(device: torch.device, grad: str | None = None, **cpu_options) 
     except ImportError:      # a torch without the pass ignores the option
         pass
     # the threshold in the options is what the compile cache's key sees
-    return {**cpu_options, **region, "post_grad_fusion_options": {
+    return {**_CPU_OPTIONS, **cpu_options, **region, "post_grad_fusion_options": {
         "decompose_mm_pass": {"cpu_max_first_dimension_decomposition": _CPU_SMALL_PRODUCT_ROWS}}}
 
 
