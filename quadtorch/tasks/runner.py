@@ -110,12 +110,12 @@ def later_step_flags(task: HoverTask, state: TaskState, policy: Callable[[Tensor
 # and compiles faster (docs/benchmarks.md, "Levers measured in session 20")
 _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 # inductor options of every graph on the CPU: the vector instruction sets are those the CPU reports
-# (cpuid), without inductor's check builds of ATen's vector headers for each of them, which took about
-# 13 s of a first compile in a fresh cache (docs/benchmarks.md, "Levers measured in session 26"). A
+# (cpuid), without inductor's check build of ATen's vector headers for each of them, a large part
+# of a first compile in a fresh cache (docs/benchmarks.md, "Levers measured in session 26"). A
 # compiler that could not build them would fail the kernels' build, loudly, not give other values
 _CPU_OPTIONS = {"cpp.vec_isa_ok": True}
 # inductor options of every graph the stepper compiles: no size and stride assertion per tensor in
-# each call of the graph's Python wrapper (about 70 in a step), a fixed cost that is much of a call at
+# each call of the graph's Python wrapper (dozens in a step), a fixed cost that is much of a call at
 # small batches (docs/benchmarks.md, "Levers measured in session 26"). Dynamo's guards check the
 # inputs' sizes and strides already; what the assertions check besides is that the kernel's op
 # returns the layout its fake promises, which tests/test_native.py and the compiled-against-eager
