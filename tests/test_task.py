@@ -890,3 +890,20 @@ def test_rollout_refuses_bad_arguments_and_names_a_non_finite_action():
     with pytest.raises(NonFiniteError, match=r"environments \[1\]"):
         env.rollout(4, broken)
     assert torch.isfinite(env.state.quad.p).all()    # the crashed vehicle restarted, the batch is clean
+
+
+def test_the_steppers_inductor_options_per_device_and_gradient_mode():
+    """What every compiled graph of the Stepper gets: no per-call size assertions on every device; on
+    the CPU the vector ISAs the CPU reports (no check builds), and scalar code for the per-step graph;
+    grad=full's buffer options where a graph may differentiate the full model's torch code."""
+    from quadtorch.dynamics.full import GRAD_COMPILE_OPTIONS
+    from quadtorch.tasks.runner import _loop_options, _step_options
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert _step_options(cpu, "lagged") == {"size_asserts": False, "cpp.vec_isa_ok": True, "cpp.simdlen": 1}
+    assert _step_options(cuda, "lagged") == {"size_asserts": False}
+    assert _step_options(cuda, "full") == {"size_asserts": False, **GRAD_COMPILE_OPTIONS}
+    loop = _loop_options(cpu, "full", cpp_wrapper=True)
+    assert loop["size_asserts"] is False and loop["cpp.vec_isa_ok"] is True and loop["cpp_wrapper"] is True
+    assert all(loop[k] == v for k, v in GRAD_COMPILE_OPTIONS.items()) and "cpp.simdlen" not in loop
+    assert _loop_options(cuda) == {"size_asserts": False}
