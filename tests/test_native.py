@@ -306,6 +306,7 @@ def test_modes_are_checked_and_a_missing_compiler_falls_back(monkeypatch, tmp_pa
     assert native.from_config(True) == "on" and native.from_config(False) == "off"
     monkeypatch.setattr(native, "_lib", None)                 # as in a fresh process
     monkeypatch.setattr(native, "_ready", False)
+    monkeypatch.setattr(native, "_traceable", False)
     monkeypatch.setenv("QUADTORCH_CACHE_DIR", str(tmp_path))  # nothing built there
     monkeypatch.setenv("CXX", "false")                       # a "compiler" that fails
     monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
@@ -367,8 +368,13 @@ with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     try:
         got = f(s, before)
-    except RuntimeError as err:
+    except RuntimeError as err:                    # the failed build: this call cannot run the op ...
         print("ERROR", err)
+        again = f(s, before)                       # ... the next one traces the torch code
+        want = full_interval(s, before, 20, ones, ones, P, 0.001)
+        assert len(graphs) == 2 and not any("quadtorch" in t for t in graphs[1]), graphs
+        assert all(torch.equal(x, y) for x, y in zip(again, want))
+        print("RETRACED")
         sys.exit(0)
 assert any("quadtorch.full_interval" in t for t in graphs[0]), graphs
 assert waits == ["full_interval"], waits          # the first call waited for the build ...
@@ -384,7 +390,8 @@ print("OK")
 def test_a_graph_traced_during_the_background_build_calls_the_op_which_waits_for_it(outcome, tmp_path):
     """``prepare(background=True)``: a graph traced while the kernel builds calls the op; its first
     call waits for the build, later calls run the C++ kernel with no recompile, and the values are the
-    eager kernel's. A build that fails after the trace is named by the op's error. In a fresh process
+    eager kernel's. A build that fails after the trace is named by the op's error, and the next call
+    traces the torch code. In a fresh process
     (the op's CPU kernel not loaded there yet), the build itself simulated around the cached library."""
     import subprocess
     import sys
@@ -399,6 +406,7 @@ def test_a_graph_traced_during_the_background_build_calls_the_op_which_waits_for
     else:
         assert "whose build failed after the graph was traced" in res.stdout and "native=false" in res.stdout, \
             res.stdout
+        assert res.stdout.strip().endswith("RETRACED"), res.stdout
 
 
 @pytest.mark.parametrize("grad", ["simple", "lagged", "full"])

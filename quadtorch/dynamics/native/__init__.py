@@ -61,6 +61,10 @@ GRAD_WIDTH = STATE_WIDTH + 8
 _mode = "auto"
 _lib = None            # the loaded library, False once building failed
 _ready = False         # _lib loaded (a plain flag: what a traced graph may read)
+# a graph traced now may call the op: the library loaded, or its background build under way (the op's
+# first call then waits, _wait_for_build). A plain flag that a trace reads and dynamo guards: it stays
+# set when the build succeeds, and a failed build clears it, so that later calls trace the torch code
+_traceable = False
 _error = ""            # why building failed
 _lock = threading.Lock()
 _builder: threading.Thread | None = None     # the background build of prepare(background=True)
@@ -167,7 +171,7 @@ def _build() -> Path:
 
 
 def _library(required: bool = False):
-    global _lib, _ready, _error
+    global _lib, _ready, _error, _traceable
     with _lock:
         if _lib is None:
             try:
@@ -177,9 +181,9 @@ def _library(required: bool = False):
                                                                      GRAD_WIDTH):
                     raise RuntimeError("full_model.cpp and its Python binding disagree on the parameter layout")
                 torch.ops.load_library(str(path))      # registers the op's CPU kernel
-                _lib, _ready = lib, True
+                _lib, _ready, _traceable = lib, True, True
             except (OSError, RuntimeError) as err:
-                _lib, _error = False, str(err)
+                _lib, _error, _traceable = False, str(err), False
                 if not required:
                     warnings.warn(f"quadtorch: the native full model is not available, the torch code runs "
                                   f"instead (slower): {err}", RuntimeWarning, stacklevel=3)
@@ -203,14 +207,6 @@ def _building() -> bool:
     return _builder is not None and _builder.is_alive()
 
 
-@torch._dynamo.assume_constant_result
-def _traceable() -> bool:
-    """Whether a graph traced now may call the op: built, or being built (the op's first call then
-    waits, :func:`_wait_for_build`). Read once per trace, without a guard: a graph traced during the
-    build stays valid after it."""
-    return _ready or _building()
-
-
 def _usable(tensors: tuple, graph: bool) -> bool:
     """Enabled, CPU tensors of float32/64, a graph through them or not as asked, and built."""
     t = tensors[0]
@@ -219,7 +215,7 @@ def _usable(tensors: tuple, graph: bool) -> bool:
     if graph != (torch.is_grad_enabled() and any(x.requires_grad for x in tensors if isinstance(x, Tensor))):
         return False
     if torch.compiler.is_compiling():
-        return _traceable()        # prepare() ran before tracing: no compiler call inside a graph
+        return _traceable          # prepare() ran before tracing: no compiler call inside a graph
     if getattr(_probing, "on", False) and _building():
         return False
     return _library(required=_mode == "on") is not None
@@ -242,13 +238,14 @@ def prepare(background: bool = False) -> bool:
     can call it; whether it is available. With ``background`` (in ``auto`` only, where a build is
     needed) the build runs in a thread and ``True`` means under way: eager calls wait for it, and
     graphs traced meanwhile call the op (module docstring)."""
-    global _builder
+    global _builder, _traceable
     if _mode == "off":
         return False
     if background and _mode == "auto" and _lib is None and not _building():
         with contextlib.suppress(RuntimeError):       # no compiler: _library() below says so
             if not _target()[1].exists():
                 _builder = threading.Thread(target=_library, name="quadtorch-native-build")
+                _traceable = True
                 _builder.start()
                 return True
     return _library(required=_mode == "on") is not None
