@@ -325,61 +325,60 @@ def test_modes_are_checked_and_a_missing_compiler_falls_back(monkeypatch, tmp_pa
 
 
 _BACKGROUND_BUILD = r'''
-import os, sys, tempfile, threading, time, warnings
+import os, sys, tempfile, threading, warnings
 import torch
+from torch._dynamo.testing import AotEagerAndRecordGraphs
 from quadtorch.config import as_container, group_config
 from quadtorch.dynamics import QuadrotorParams, QuadState, native
 from quadtorch.dynamics.full import full_interval
 
 fail = sys.argv[1] == "fail"
-traced, waits = threading.Event(), []
-build = native._build
-
 built = native._build()                 # the cached library (built by the test process)
 os.environ["QUADTORCH_CACHE_DIR"] = tempfile.mkdtemp()      # a fresh machine's cache: a build is needed
+arrived, waits = threading.Event(), []
 
 
-def slow_build():                      # the build ends only once the graph is traced, and a while after
-    traced.wait(60)
-    time.sleep(0.5)
+def slow_build():                      # the build ends only once the op's first call waits for it
+    arrived.wait(60)
     if fail:
         raise RuntimeError("g++ failed (simulated)")
     return built
 
 
+def counted_wait(*args):
+    waits.append(args[0])
+    arrived.set()
+    return wait(*args)
+
+
 native._build = slow_build
-wait = native._wait_for_build
-native._wait_for_build = lambda *a: (waits.append(a[0]), wait(*a))[1]
-graphs = []
-
-def backend(gm, example_inputs):
-    graphs.append([str(n.target) for n in gm.graph.nodes if n.op == "call_function"])
-    traced.set()
-    return gm.forward
-
+wait, native._wait_for_build = native._wait_for_build, counted_wait
 P = QuadrotorParams.from_config(as_container(group_config("quadrotor", "example")))
 g = torch.Generator().manual_seed(0)
 s = QuadState(torch.randn(5, 3, generator=g), torch.eye(3).expand(5, 3, 3).clone(), torch.randn(5, 3, generator=g),
               torch.randn(5, 3, generator=g), P.hover_motor_speed * torch.ones(5, 4), torch.zeros(5, 3))
 before, ones = torch.tensor([9.81, 0.1, -0.2, 0.3]).expand(5, 4).clone(), torch.ones(5, 1)
-f = torch.compile(lambda s, c: full_interval(s, c, 20, ones, ones, P, 0.001), backend=backend, fullgraph=True)
+rec = AotEagerAndRecordGraphs()
+f = torch.compile(lambda s, c: full_interval(s, c, 20, ones, ones, P, 0.001), backend=rec, fullgraph=True)
+calls_op = lambda graph: any("quadtorch.full_interval" in str(n.target) for n in graph.graph.nodes)
 assert native.prepare(background=True) and native._building()
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     try:
         got = f(s, before)
-    except RuntimeError as err:                    # the failed build: this call cannot run the op ...
+    except native.BuildFailed as err:              # the failed build: this call cannot run the op ...
         print("ERROR", err)
         again = f(s, before)                       # ... the next one traces the torch code
         want = full_interval(s, before, 20, ones, ones, P, 0.001)
-        assert len(graphs) == 2 and not any("quadtorch" in t for t in graphs[1]), graphs
-        assert all(torch.equal(x, y) for x, y in zip(again, want))
+        assert len(rec.graphs) == 2 and calls_op(rec.fw_graphs[0]) and not calls_op(rec.fw_graphs[1])
+        for x, y in zip(again, want):
+            torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
         print("RETRACED")
         sys.exit(0)
-assert any("quadtorch.full_interval" in t for t in graphs[0]), graphs
+assert calls_op(rec.fw_graphs[0]), rec.fw_graphs[0]
 assert waits == ["full_interval"], waits          # the first call waited for the build ...
 f(s, before)
-assert waits == ["full_interval"] and len(graphs) == 1    # ... a later one ran the C++ kernel, no recompile
+assert waits == ["full_interval"] and len(rec.graphs) == 1    # ... a later one ran the C++ kernel, no recompile
 want = full_interval(s, before, 20, ones, ones, P, 0.001)
 assert all(torch.equal(x, y) for x, y in zip(got, want))
 print("OK")

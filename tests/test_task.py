@@ -907,3 +907,27 @@ def test_the_steppers_inductor_options_per_device_and_gradient_mode():
     assert loop["size_asserts"] is False and loop["cpp.vec_isa_ok"] is True and loop["cpp_wrapper"] is True
     assert all(loop[k] == v for k, v in GRAD_COMPILE_OPTIONS.items()) and "cpp.simdlen" not in loop
     assert _loop_options(cuda) == {"size_asserts": False}
+
+
+def test_a_compiled_graph_whose_kernel_build_failed_is_called_once_more():
+    """A graph traced during the C++ kernel's background build whose build then failed raises
+    ``native.BuildFailed`` once; the stepper calls it again (which traces the torch code, test_native);
+    other errors pass through."""
+    from quadtorch.dynamics import native
+    from quadtorch.tasks.runner import _rerun_on_failed_build
+
+    calls = []
+
+    def graph(x):
+        calls.append(x)
+        if len(calls) == 1:
+            raise native.BuildFailed("simulated")
+        return x + 1
+
+    assert _rerun_on_failed_build(graph)(1) == 2 and calls == [1, 1]
+
+    def broken(x):
+        raise RuntimeError("another fault")
+
+    with pytest.raises(RuntimeError, match="another fault"):
+        _rerun_on_failed_build(broken)(1)

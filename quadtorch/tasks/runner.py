@@ -112,7 +112,8 @@ _CPU_STEP_OPTIONS = {"cpp.simdlen": 1}
 # inductor options of every graph on the CPU: the vector instruction sets are those the CPU reports
 # (cpuid), without inductor's check build of ATen's vector headers for each of them, a large part
 # of a first compile in a fresh cache (docs/benchmarks.md, "Levers measured in session 26"). A
-# compiler that could not build them would fail the kernels' build, loudly, not give other values
+# compiler that could not build them would fail the kernels' build, loudly, not give other values.
+# Inductor keeps the answer per process: the first graph compiled decides it for every later one
 _CPU_OPTIONS = {"cpp.vec_isa_ok": True}
 # inductor options of every graph the stepper compiles: no size and stride assertion per tensor in
 # each call of the graph's Python wrapper (dozens in a step), a fixed cost that is much of a call at
@@ -171,6 +172,18 @@ def one_call_refusal(task: HoverTask, grad: str) -> str | None:
     return None
 
 
+def _rerun_on_failed_build(fn: Callable) -> Callable:
+    """``fn`` (compiled), called once more where its graph, traced during the C++ kernel's background
+    build, called the kernel and the build failed (:class:`native.BuildFailed`): the second call
+    traces the torch code, as ``native=auto`` promises. The graphs are pure, so calling again is safe."""
+    def call(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except native.BuildFailed:
+            return fn(*args, **kwargs)
+    return call
+
+
 class Stepper:
     """``reset`` and ``step`` of ``task``, the step's tensor work compiled when ``compile``.
 
@@ -209,7 +222,8 @@ class Stepper:
             options = _step_options(self.task.device, grad)
             key = (fn.__name__, tuple(sorted(options.items())))
             if key not in self._compiles:
-                self._compiles[key] = torch.compile(fn, dynamic=self._dynamic, options=options)
+                self._compiles[key] = _rerun_on_failed_build(torch.compile(fn, dynamic=self._dynamic,
+                                                                           options=options))
             compiled = self._by_grad[(fn.__name__, grad)] = self._compiles[key]
         return compiled
 
@@ -251,7 +265,8 @@ class Stepper:
         with torch.no_grad():
             if self.compiled and self._block is None:
                 options = _loop_options(task.device, cpp_wrapper=True)
-                self._block = torch.compile(self._rollout_block, dynamic=self._dynamic, options=options)
+                self._block = _rerun_on_failed_build(torch.compile(self._rollout_block, dynamic=self._dynamic,
+                                                                   options=options))
             state, obs, record, bad = (self._block or self._rollout_block)(state, steps, draws, policy, action)
         self._refuse_non_finite(bad)
         return state, obs, record
@@ -318,8 +333,8 @@ class Stepper:
         state = map_state(lambda x: x.contiguous() if x.numel() else x.new_empty(x.shape), state)
         key = (grad, cost is not None)
         if key not in self._windows:
-            self._windows[key] = torch.compile(self._window_loop, dynamic=self._dynamic,
-                                               options=_loop_options(task.device, grad))
+            self._windows[key] = _rerun_on_failed_build(torch.compile(self._window_loop, dynamic=self._dynamic,
+                                                                      options=_loop_options(task.device, grad)))
         # the loop's count is a data-dependent size of the stored carries, which inductor compiles
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):

@@ -182,7 +182,7 @@ def _library(required: bool = False):
                     raise RuntimeError("full_model.cpp and its Python binding disagree on the parameter layout")
                 torch.ops.load_library(str(path))      # registers the op's CPU kernel
                 _lib, _ready, _traceable = lib, True, True
-            except (OSError, RuntimeError) as err:
+            except Exception as err:       # whatever stops the build or the load: the torch code runs
                 _lib, _error, _traceable = False, str(err), False
                 if not required:
                     warnings.warn(f"quadtorch: the native full model is not available, the torch code runs "
@@ -300,14 +300,21 @@ def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_su
     return p.new_empty((p.shape[0], GRAD_WIDTH))
 
 
+class BuildFailed(RuntimeError):
+    """A compiled graph traced during the background build called the op, and the build failed: the
+    call cannot run, and the next call of the graph traces the torch code (its guard on the flag
+    fails). The :class:`~quadtorch.tasks.runner.Stepper` calls its graphs once more on this error."""
+
+
 def _wait_for_build(name: str, tensors: tuple) -> None:
     """Before the C++ library has registered the op's CPU kernel, a call (of a graph traced during
     the background build) lands here: wait for the build, or say why the op cannot run."""
     if any(isinstance(x, Tensor) and x.device.type != "cpu" for x in tensors):
         raise RuntimeError(f"quadtorch::{name}: the C++ full model runs on CPU tensors only")
     if _library() is None:
-        raise RuntimeError(f"quadtorch::{name}: a compiled graph calls the C++ full model, whose build failed "
-                           f"after the graph was traced ({_error}); set native=false to run the torch code")
+        raise BuildFailed(f"quadtorch::{name}: a compiled graph calls the C++ full model, whose build failed "
+                          f"after the graph was traced ({_error}); call the graph again to run the torch code, "
+                          f"or set native=false")
 
 
 # Until the library loads, calls of the ops reach these kernels; once it has loaded, its CPU kernels
