@@ -124,15 +124,18 @@ _CPU_OPTIONS = {"cpp.vec_isa_ok": True}
 _WRAPPER_OPTIONS = {"size_asserts": False}
 
 
-def _step_options(device: torch.device, grad: str | None) -> dict:
-    """Inductor options of a compiled step or window on ``device`` with gradient mode ``grad``: a
-    graph of grad=full may differentiate through the full model's torch code, so it compiles with
+def _graph_options(device: torch.device, grad: str | None) -> dict:
+    """Inductor options of every graph the stepper compiles on ``device`` with gradient mode ``grad``:
+    a graph of grad=full may differentiate through the full model's torch code, so it compiles with
     ``full.GRAD_COMPILE_OPTIONS`` (no buffer reuse, no in-place writes; their cost where the kernel's
     backward runs: docs/benchmarks.md, "Levers measured in session 25")."""
-    options = {**_WRAPPER_OPTIONS, **({**_CPU_OPTIONS, **_CPU_STEP_OPTIONS} if device.type == "cpu" else {})}
-    if grad == "full":
-        options.update(GRAD_COMPILE_OPTIONS)
-    return options
+    return {**_WRAPPER_OPTIONS, **(_CPU_OPTIONS if device.type == "cpu" else {}),
+            **(GRAD_COMPILE_OPTIONS if grad == "full" else {})}
+
+
+def _step_options(device: torch.device, grad: str | None) -> dict:
+    """Inductor options of a compiled step or window step (one call per step)."""
+    return {**_graph_options(device, grad), **(_CPU_STEP_OPTIONS if device.type == "cpu" else {})}
 
 
 # the one-call loops on the CPU: a matrix product of at most this many rows (the policy's layers at
@@ -143,11 +146,10 @@ _CPU_SMALL_PRODUCT_ROWS = 4
 
 
 def _loop_options(device: torch.device, grad: str | None = None, **cpu_options) -> dict:
-    """Inductor options of a one-call loop on ``device`` with gradient mode ``grad`` (off the CPU:
-    the defaults, but for the wrapper's and grad=full's)."""
-    region = {**_WRAPPER_OPTIONS, **(GRAD_COMPILE_OPTIONS if grad == "full" else {})}
+    """Inductor options of a one-call loop on ``device`` with gradient mode ``grad``."""
+    options = _graph_options(device, grad)
     if device.type != "cpu":
-        return region
+        return options
     try:     # torch 2.13 reads the pass's threshold from its module, not from the options: set it there
         from torch._inductor.fx_passes import decompose_mem_bound_mm as pass_module
         if hasattr(pass_module, "cpu_max_first_dimension_decomposition"):
@@ -156,7 +158,7 @@ def _loop_options(device: torch.device, grad: str | None = None, **cpu_options) 
     except ImportError:      # a torch without the pass ignores the option
         pass
     # the threshold in the options is what the compile cache's key sees
-    return {**_CPU_OPTIONS, **cpu_options, **region, "post_grad_fusion_options": {
+    return {**options, **cpu_options, "post_grad_fusion_options": {
         "decompose_mm_pass": {"cpu_max_first_dimension_decomposition": _CPU_SMALL_PRODUCT_ROWS}}}
 
 
@@ -182,6 +184,11 @@ def _rerun_on_failed_build(fn: Callable) -> Callable:
         except native.BuildFailed:
             return fn(*args, **kwargs)
     return call
+
+
+def _compile(fn: Callable, dynamic: bool | None, options: dict) -> Callable:
+    """``torch.compile(fn)`` as the stepper runs its graphs (:func:`_rerun_on_failed_build`)."""
+    return _rerun_on_failed_build(torch.compile(fn, dynamic=dynamic, options=options))
 
 
 class Stepper:
@@ -222,8 +229,7 @@ class Stepper:
             options = _step_options(self.task.device, grad)
             key = (fn.__name__, tuple(sorted(options.items())))
             if key not in self._compiles:
-                self._compiles[key] = _rerun_on_failed_build(torch.compile(fn, dynamic=self._dynamic,
-                                                                           options=options))
+                self._compiles[key] = _compile(fn, self._dynamic, options)
             compiled = self._by_grad[(fn.__name__, grad)] = self._compiles[key]
         return compiled
 
@@ -265,8 +271,7 @@ class Stepper:
         with torch.no_grad():
             if self.compiled and self._block is None:
                 options = _loop_options(task.device, cpp_wrapper=True)
-                self._block = _rerun_on_failed_build(torch.compile(self._rollout_block, dynamic=self._dynamic,
-                                                                   options=options))
+                self._block = _compile(self._rollout_block, self._dynamic, options)
             state, obs, record, bad = (self._block or self._rollout_block)(state, steps, draws, policy, action)
         self._refuse_non_finite(bad)
         return state, obs, record
@@ -333,8 +338,7 @@ class Stepper:
         state = map_state(lambda x: x.contiguous() if x.numel() else x.new_empty(x.shape), state)
         key = (grad, cost is not None)
         if key not in self._windows:
-            self._windows[key] = _rerun_on_failed_build(torch.compile(self._window_loop, dynamic=self._dynamic,
-                                                                      options=_loop_options(task.device, grad)))
+            self._windows[key] = _compile(self._window_loop, self._dynamic, _loop_options(task.device, grad))
         # the loop's count is a data-dependent size of the stored carries, which inductor compiles
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):

@@ -317,19 +317,18 @@ def _wait_for_build(name: str, tensors: tuple) -> None:
                           f"or set native=false")
 
 
+def _kernel_before_the_build(name: str):
+    def kernel(*args):
+        _wait_for_build(name, args)
+        return getattr(torch.ops.quadtorch, name).default(*args)
+    return kernel
+
+
 # Until the library loads, calls of the ops reach these kernels; once it has loaded, its CPU kernels
 # take precedence over them (a backend's own kernel comes before the composite one), so a call runs
 # no Python from then on.
-@torch.library.impl(_LIBRARY, "full_interval", "CompositeExplicitAutograd")
-def _full_interval_before_the_build(*args):
-    _wait_for_build("full_interval", args)
-    return torch.ops.quadtorch.full_interval.default(*args)
-
-
-@torch.library.impl(_LIBRARY, "full_interval_vjp", "CompositeExplicitAutograd")
-def _full_interval_vjp_before_the_build(*args):
-    _wait_for_build("full_interval_vjp", args)
-    return torch.ops.quadtorch.full_interval_vjp.default(*args)
+for _name in ("full_interval", "full_interval_vjp"):
+    torch.library.impl(_LIBRARY, _name, "CompositeExplicitAutograd")(_kernel_before_the_build(_name))
 
 
 def full_interval_op(*args):
