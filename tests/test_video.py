@@ -41,6 +41,9 @@ def test_video_has_one_frame_per_period_and_the_plotted_vehicles(tmp_path, task)
     (img,) = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0}).Reload().Images("eval/video")
     gif = iio.imread(img.encoded_image_string, extension=".gif", index=None)
     assert img.step == 7 and gif.shape[0] == n and gif.shape[1] == math.ceil(frames.shape[1] / 2)
+    # the quantised palette keeps the picture: the gif's frames are the video's, shrunk, to a few shades
+    for k in (0, n - 1):
+        assert abs(gif[k][..., :3].astype(float) - frames[2 * k, ::2, ::2].astype(float)).mean() < 4.5
 
 
 def test_video_needs_the_attitudes(tmp_path):

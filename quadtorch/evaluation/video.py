@@ -4,6 +4,7 @@ with matplotlib and encoded by imageio: mp4 through its ffmpeg plugin, a gif whe
 missing. :func:`tensorboard_video` puts the same video into a run's TensorBoard log."""
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import matplotlib
@@ -140,10 +141,22 @@ def tensorboard_video(writer, tag: str, video: str | Path, step: int, fps: int =
     src_fps = float(meta.get("fps") or 1000.0 / float(meta.get("duration") or 40.0))
     every = max(1, int(round(src_fps / fps)))
     frames = [np.asarray(f)[::shrink, ::shrink, :3] for i, f in enumerate(iio.imiter(video)) if i % every == 0]
-    gif = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=1000.0 * every / src_fps, loop=0)
+    gif = _gif(frames, duration_ms=1000.0 * every / src_fps)
     h, w, c = frames[0].shape
     image = Summary.Image(height=h, width=w, colorspace=c, encoded_image_string=gif)
     # the route SummaryWriter.add_video itself takes (its file writer), with the gif made here
     writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
     writer.flush()
     return len(frames)
+
+
+def _gif(frames: list[np.ndarray], duration_ms: float, colors: int = 128) -> bytes:
+    """An animated gif of RGB ``frames``, each with its own palette from pillow's fast octree
+    quantiser: far quicker than pillow's default (median cut), and on line plots only shades
+    differ (docs/benchmarks.md, "Levers measured in session 27")."""
+    from PIL import Image
+
+    images = [Image.fromarray(f).quantize(colors=colors, method=Image.Quantize.FASTOCTREE) for f in frames]
+    buf = io.BytesIO()
+    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=duration_ms, loop=0)
+    return buf.getvalue()
