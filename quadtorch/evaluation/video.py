@@ -133,7 +133,7 @@ def tensorboard_video(writer, tag: str, video: str | Path, step: int, fps: int =
     """Add the video file ``video`` to the TensorBoard ``writer`` (a ``SummaryWriter``) as ``tag`` at
     ``step``: an animated gif in the Images tab, as ``SummaryWriter.add_video`` makes, at ``fps``
     frames per second of real time and 1/``shrink`` of the size. (``add_video`` itself needs moviepy
-    1.x; imageio, which wrote the file, encodes the gif here.) Returns the number of frames."""
+    1.x; imageio reads the file back, pillow encodes the gif here.) Returns the number of frames."""
     import imageio.v3 as iio
     from tensorboard.compat.proto.summary_pb2 import Summary
 
