@@ -84,8 +84,12 @@ def trajectory_video(result: EvalResult, path: str | Path, dt: float, goal=None,
     clock = fig.suptitle("")
     crash_at = _crash_steps(result, k)
     out = _output_path(Path(path))
-    options = dict(fps=fps, codec="libx264", macro_block_size=1) if out.suffix == ".mp4" else \
-        dict(duration=1000.0 / fps, loop=0)
+    mp4 = out.suffix == ".mp4"
+    # x264's veryfast preset: the encoder, in its own process, kept the drawing waiting at its default
+    # preset (and the file is no larger); ffmpeg takes the canvas's RGBA frames as they are, without
+    # a copy to RGB here (docs/benchmarks.md, "Levers measured in session 27")
+    options = dict(fps=fps, codec="libx264", macro_block_size=1, ffmpeg_params=["-preset", "veryfast"]) if mp4 \
+        else dict(duration=1000.0 / fps, loop=0)
 
     # The axes, panes, ticks and the fixed goal or reference are drawn once; each frame restores
     # that background and draws only the moving artists on it (a full 3D redraw per frame costs
@@ -113,7 +117,8 @@ def trajectory_video(result: EvalResult, path: str | Path, dt: float, goal=None,
                 fig.canvas.restore_region(background)
                 for artist in moving:
                     fig.draw_artist(artist)
-                writer.append_data(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+                frame = np.asarray(fig.canvas.buffer_rgba())
+                writer.append_data(frame if mp4 else frame[..., :3])
     try:
         return write_atomic(out, write)
     finally:
