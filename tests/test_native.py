@@ -1,7 +1,8 @@
 """The C++ full model (quadtorch/dynamics/native) against the torch code it replaces: same values
 to float rounding, the split state, randomised vehicles, wind, a broken vehicle that stays its
 own, the custom op inside torch.compile, and the fallback when no compiler builds it; its
-hand-written backward against autograd through the torch code and against finite differences."""
+hand-written backward against autograd through the torch code and against finite differences.
+The library's policy op (``mlp_relu``) against torch's layers, and where compiled steps use it."""
 import warnings
 
 import pytest
@@ -424,3 +425,88 @@ def test_the_flags_probe_gives_the_kernels_flags_with_the_torch_code(grad):
         kernel = later_step_flags(task, state, policy, grad)
     with native.using("off"):
         assert later_step_flags(task, state, policy, grad) == kernel
+
+
+def _policy(dtype, inputs: bool = False, activation: str = "relu"):
+    """The paper's MLP shape, narrower; with ``inputs`` a fixed layer in front (as the features' pose layer)."""
+    from quadtorch.policies.mlp import MLPPolicy
+
+    class Extra(torch.nn.Module):             # obs [N, 6] -> [N, 8]
+        def forward(self, x):
+            return torch.cat([x, x[:, :2].square()], -1)
+    torch.manual_seed(0)
+    p = MLPPolicy(6, [16, 12], torch.tensor([9.81, 0.0, 0.0, 0.0]), activation=activation,
+                  inputs=Extra() if inputs else None, extra_inputs=2 if inputs else 0).to(dtype)
+    with torch.no_grad():                     # an output layer of full scale: every gradient matters
+        p.head.weight.normal_()
+    return p
+
+
+def _layers(p):
+    linears = [m for m in p.body if isinstance(m, torch.nn.Linear)]
+    return [m.weight for m in linears], [m.bias for m in linears]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_mlp_op_gives_the_values_and_gradients_of_torchs_layers(dtype):
+    """``quadtorch::mlp_relu``: the output of nn.Linear and nn.ReLU bit for bit; its backward the
+    gradients autograd gives through them, to rounding, for the input, every weight and every bias."""
+    p = _policy(dtype)
+    weights, biases = _layers(p)
+    x = torch.randn(9, 6, dtype=dtype, requires_grad=True)
+    got, want = native.mlp_relu(x, weights, biases), p.net(x)
+    assert torch.equal(got, want)
+    w = torch.randn_like(want)
+    g_got = torch.autograd.grad((got * w).sum(), [x, *weights, *biases])
+    g_want = torch.autograd.grad((want * w).sum(), [x, *weights, *biases])
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-6)
+    for name, a, b in zip(["x"] + [f"weight {k}" for k in range(3)] + [f"bias {k}" for k in range(3)], g_got, g_want):
+        torch.testing.assert_close(a, b, **tol, msg=lambda m: f"{name}: {m}")
+
+
+def test_the_mlp_op_passes_gradcheck_and_refuses_unpaired_layers_by_name():
+    p = _policy(torch.float64)
+    weights, biases = _layers(p)
+    x = torch.randn(5, 6, dtype=torch.float64, requires_grad=True)
+    n = len(weights)
+    assert torch.autograd.gradcheck(lambda x, *q: native.mlp_relu(x, list(q[:n]), list(q[n:])), (x, *weights, *biases))
+    with pytest.raises(RuntimeError, match="weights and biases: one of each per layer"):
+        torch.ops.quadtorch.mlp_relu(x, weights, biases[:-1])
+    with pytest.raises(RuntimeError, match="hidden: one activation per hidden layer"):
+        torch.ops.quadtorch.mlp_relu_backward(x[:, :4], x, weights, [])
+
+
+@pytest.mark.filterwarnings("ignore:Your compiler for AOTAutograd")     # torch's recording backend
+def test_a_compiled_policy_with_gradients_runs_its_layers_as_one_op_each_way():
+    """Traced with a gradient on the CPU, from ``MLP_MIN_ROWS`` rows on, the policy's ReLU layers are
+    one call of the op in the forward graph and one of its backward in the backward graph (no
+    elementwise ReLU code), with the eager values and gradients; with fewer rows, without a
+    gradient, or with another activation the layers are traced as torch's modules."""
+    from torch._dynamo.testing import AotEagerAndRecordGraphs
+
+    def graphs(p, n, grad=True):
+        x = torch.randn(n, 6, requires_grad=grad)
+        torch._dynamo.reset()
+        rec = AotEagerAndRecordGraphs()
+        with torch.set_grad_enabled(grad):
+            got = torch.compile(lambda x: p(x).sin().sum(), backend=rec, fullgraph=True)(x)
+            want = p(x).sin().sum()
+        if grad:
+            params = [x, *p.parameters()]
+            for a, b in zip(torch.autograd.grad(got, params), torch.autograd.grad(want, params)):
+                torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+        nodes = [str(node.target) for g in (*rec.fw_graphs, *rec.bw_graphs, *rec.graphs)
+                 for node in g.graph.nodes if node.op == "call_function"]
+        torch._dynamo.reset()
+        return ([t for t in nodes if "quadtorch.mlp_relu" in t and "backward" not in t],
+                [t for t in nodes if "mlp_relu_backward" in t], [t for t in nodes if "relu" in t or "threshold" in t])
+
+    n = native.MLP_MIN_ROWS
+    for inputs in (False, True):
+        fwd, bwd, relu = graphs(_policy(torch.float32, inputs), n)
+        assert len(fwd) == 1 and len(bwd) == 1 and len(relu) == 2, (fwd, bwd, relu)  # the op's two calls only
+    for p, rows, grad in ((_policy(torch.float32), n - 1, True), (_policy(torch.float32), n, False),
+                          (_policy(torch.float32, activation="tanh"), n, True)):
+        fwd, bwd, _ = graphs(p, rows, grad)
+        assert not fwd and not bwd

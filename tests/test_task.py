@@ -838,11 +838,17 @@ def test_compiled_window_differentiates_the_full_models_torch_code_as_eager_step
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
-def test_compiled_window_step_compiles_once_and_agrees_with_eager_steps():
+@pytest.mark.parametrize("fused", [False, True])
+def test_compiled_window_step_compiles_once_and_agrees_with_eager_steps(fused, monkeypatch):
     """BPTT's default window (``one_call=False``): compiled, each step is one graph with the policy
     inside, compiled once for the whole window (its start has a later step's grad flags, its return
-    starts requiring grad), with the returns and policy gradients of eager steps to rounding."""
+    starts requiring grad), with the returns and policy gradients of eager steps to rounding; also
+    with the policy's layers as the C++ op (``fused``: what batches of ``MLP_MIN_ROWS`` get)."""
     from torch._dynamo.utils import counters
+    if fused:
+        if not native.prepare():
+            pytest.skip("no C++ compiler builds the native kernels here")
+        monkeypatch.setattr(native, "MLP_MIN_ROWS", 1)
     eager, policy, stepper, start, cost = _window_case(compile=False)
     compiled, _, cstepper, cstart, _ = _window_case(compile=True)
     _, want = stepper.window(start, 6, eager.generator, policy, "simple", cost, one_call=False)

@@ -6,6 +6,8 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
+from quadtorch.dynamics import native
+
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 
 
@@ -71,6 +73,12 @@ class MLPPolicy(nn.Module):
             head.bias.copy_(self.u_hover.to(head.bias.dtype))
 
     def forward(self, obs: Tensor) -> Tensor:
+        if torch.compiler.is_compiling() and self.activation == "relu":
+            layers = list(self.net)
+            linears = layers[1 if self._has_inputs else 0::2]         # Linear, ReLU, ..., Linear
+            weights, biases = [m.weight for m in linears], [m.bias for m in linears]
+            if native.fused_mlp(obs, (*weights, *biases)):          # a compiled step on the CPU: one C++ op
+                return native.mlp_relu(layers[0](obs) if self._has_inputs else obs, weights, biases)
         return self.net(obs)
 
 

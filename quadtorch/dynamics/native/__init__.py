@@ -300,6 +300,67 @@ def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_su
     return p.new_empty((p.shape[0], GRAD_WIDTH))
 
 
+_LIBRARY.define("mlp_relu(Tensor x, Tensor[] weights, Tensor[] biases) -> Tensor[]")
+# The policy's MLP with ReLU hidden layers (full_model.cpp's last part): the output ``[N, D_out]``, then
+# the hidden layers' activations. Its backward is ``mlp_relu_backward`` (:class:`_MLPReLU`).
+
+
+@torch.library.register_fake("quadtorch::mlp_relu")
+def _(x, weights, biases):
+    return [x.new_empty((x.shape[0], weights[-1].shape[0])), *(x.new_empty((x.shape[0], w.shape[0]))
+                                                               for w in weights[:-1])]
+
+
+_LIBRARY.define("mlp_relu_backward(Tensor grad, Tensor x, Tensor[] weights, Tensor[] hidden) -> Tensor[]")
+# The gradients of ``mlp_relu``'s x, weights and biases, in that order, from its output's gradient.
+
+
+@torch.library.register_fake("quadtorch::mlp_relu_backward")
+def _(grad, x, weights, hidden):
+    return [torch.empty_like(x), *(torch.empty_like(w) for w in weights), *(w.new_empty(w.shape[0]) for w in weights)]
+
+
+class _MLPReLU(torch.autograd.Function):
+    """``mlp_relu`` with ``mlp_relu_backward`` as its backward. The ops themselves have no autograd
+    kernel: a compiled graph calls them straight into C++ (an autograd formula registered on the op
+    would be a Python kernel on every call, grad mode on or off)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, *params: Tensor) -> Tensor:
+        n = len(params) // 2
+        out = torch.ops.quadtorch.mlp_relu(x, list(params[:n]), list(params[n:]))
+        ctx.save_for_backward(x, *params[:n], *out[1:])
+        ctx.layers = n
+        return out[0]
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        x, *rest = ctx.saved_tensors
+        n = ctx.layers
+        return tuple(torch.ops.quadtorch.mlp_relu_backward(grad, x, rest[:n], rest[n:]))
+
+
+# the batch from which a compiled step runs the policy as mlp_relu: below it the op's fixed cost per
+# call exceeds what it saves (docs/benchmarks.md, "Levers measured in session 28")
+MLP_MIN_ROWS = 32
+
+
+def fused_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
+    """Whether a ReLU MLP of ``params`` on ``x`` ``[N, D]`` runs as ``quadtorch::mlp_relu``: inside a
+    graph that ``torch.compile`` traces (not an export) with a gradient to its parameters, on the CPU,
+    in float32/64, with at least :data:`MLP_MIN_ROWS` rows, the library built or being built. Eager
+    calls keep torch's modules: the op gains only against inductor's scalar per-step code."""
+    return (torch.compiler.is_compiling() and not torch.compiler.is_exporting() and x.dim() == 2
+            and x.shape[0] >= MLP_MIN_ROWS and all(p.dtype == x.dtype for p in params)
+            and _usable((x, *params), graph=True))
+
+
+def mlp_relu(x: Tensor, weights: list[Tensor], biases: list[Tensor]) -> Tensor:
+    """``x`` through the layers ``(weights[k], biases[k])``, ReLU between them (nn.Linear's values),
+    as the op ``quadtorch::mlp_relu`` with its backward."""
+    return _MLPReLU.apply(x, *weights, *biases)
+
+
 class BuildFailed(RuntimeError):
     """A compiled graph traced during the background build called the op, and the build failed: the
     call cannot run, and the next call of the graph traces the torch code (its guard on the flag
@@ -310,9 +371,9 @@ def _wait_for_build(name: str, tensors: tuple) -> None:
     """Before the C++ library has registered the op's CPU kernel, a call (of a graph traced during
     the background build) lands here: wait for the build, or say why the op cannot run."""
     if any(isinstance(x, Tensor) and x.device.type != "cpu" for x in tensors):
-        raise RuntimeError(f"quadtorch::{name}: the C++ full model runs on CPU tensors only")
+        raise RuntimeError(f"quadtorch::{name}: the C++ kernels run on CPU tensors only")
     if _library() is None:
-        raise BuildFailed(f"quadtorch::{name}: a compiled graph calls the C++ full model, whose build failed "
+        raise BuildFailed(f"quadtorch::{name}: a compiled graph calls the C++ kernels, whose build failed "
                           f"after the graph was traced ({_error}); call the graph again to run the torch code, "
                           f"or set native=false")
 
@@ -327,7 +388,7 @@ def _kernel_before_the_build(name: str):
 # Until the library loads, calls of the ops reach these kernels; once it has loaded, its CPU kernels
 # take precedence over them (a backend's own kernel comes before the composite one), so a call runs
 # no Python from then on.
-for _name in ("full_interval", "full_interval_vjp"):
+for _name in ("full_interval", "full_interval_vjp", "mlp_relu", "mlp_relu_backward"):
     torch.library.impl(_LIBRARY, _name, "CompositeExplicitAutograd")(_kernel_before_the_build(_name))
 
 

@@ -4,7 +4,9 @@
 // equations, same order of operations as full.py; the backward gives what autograd through it
 // gives (the tests compare both); quadtorch/dynamics/native/__init__.py builds this file with the
 // system C++ compiler (against torch's headers) and loads it as the torch custom ops
-// ``quadtorch::full_interval`` and ``quadtorch::full_interval_vjp``.
+// ``quadtorch::full_interval`` and ``quadtorch::full_interval_vjp``. The end of the file holds a second,
+// unrelated pair: the policy's ReLU MLP forward and backward (``quadtorch::mlp_relu``), kept in this
+// file because each source file the build compiles parses torch's headers again.
 //
 // Layout: L vehicles share one SIMD register (GCC vector extensions), a group of L vehicles
 // keeps its whole state in registers over all integration steps of the interval; groups run in
@@ -22,7 +24,12 @@
 
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
+#include <ATen/ops/addmm.h>
 #include <ATen/ops/empty.h>
+#include <ATen/ops/mm.h>
+#include <ATen/ops/relu.h>
+#include <ATen/ops/sum.h>
+#include <ATen/ops/threshold_backward.h>
 #include <torch/library.h>
 
 namespace {
@@ -573,12 +580,60 @@ at::Tensor full_interval_vjp(const at::Tensor &p, const at::Tensor &R, const at:
   return out;
 }
 
+// ---------------------------------------------------------------------------------------------
+// The policy's MLP (quadtorch/policies/mlp.py) with ReLU hidden layers, for the compiled BPTT step:
+// there inductor writes scalar code (cpp.simdlen=1, quadtorch/tasks/runner.py), which suits the
+// state's 3- and 4-element rows but runs the hidden layers' ReLU, its backward and the bias
+// gradients element by element. Here they are torch's own vectorised kernels, the products the
+// same BLAS calls as nn.Linear's, in one op call each way (docs/benchmarks.md, session 28).
+
+// ``x`` [N, D], ``weights[k]`` [D_k+1, D_k], ``biases[k]`` [D_k+1]: returns the output and then the
+// hidden layers' activations (what the backward needs), the values of nn.Linear and nn.ReLU.
+std::vector<at::Tensor> mlp_relu(const at::Tensor &x, at::TensorList weights, at::TensorList biases) {
+  TORCH_CHECK(!weights.empty() && weights.size() == biases.size(),
+              "quadtorch::mlp_relu: weights and biases: one of each per layer, at least one layer; got ",
+              weights.size(), " weights and ", biases.size(), " biases");
+  const size_t last = weights.size() - 1;
+  std::vector<at::Tensor> out(weights.size());
+  at::Tensor h = x;
+  for (size_t k = 0; k < last; k++) {
+    h = at::addmm(biases[k], h, weights[k].t());
+    h.relu_();
+    out[k + 1] = h;
+  }
+  out[0] = at::addmm(biases[last], h, weights[last].t());
+  return out;
+}
+
+// The backward of ``mlp_relu``: ``grad`` [N, D_out] the output's gradient, ``hidden`` the activations
+// it returned; returns the gradients of x, of every weight and of every bias, in that order.
+std::vector<at::Tensor> mlp_relu_backward(const at::Tensor &grad, const at::Tensor &x, at::TensorList weights,
+                                          at::TensorList hidden) {
+  const size_t layers = weights.size();
+  TORCH_CHECK(layers >= 1 && hidden.size() == layers - 1,
+              "quadtorch::mlp_relu_backward: hidden: one activation per hidden layer (", layers - 1, "), got ",
+              hidden.size());
+  std::vector<at::Tensor> out(1 + 2 * layers);
+  at::Tensor g = grad;
+  for (size_t k = layers; k-- > 0;) {
+    const at::Tensor &in = k == 0 ? x : hidden[k - 1];
+    out[1 + k] = at::mm(g.t(), in);
+    out[1 + layers + k] = g.sum(0);
+    g = at::mm(g, weights[k]);
+    if (k > 0) g = at::threshold_backward(g, hidden[k - 1], 0);
+  }
+  out[0] = g;
+  return out;
+}
+
 }  // namespace
 
-// The schema is defined in __init__.py (with the op's fake for tracing); this is its CPU kernel.
+// The schemas are defined in __init__.py (with the ops' fakes for tracing); these are their CPU kernels.
 TORCH_LIBRARY_IMPL(quadtorch, CPU, m) {
   m.impl("full_interval", &full_interval);
   m.impl("full_interval_vjp", &full_interval_vjp);
+  m.impl("mlp_relu", &mlp_relu);
+  m.impl("mlp_relu_backward", &mlp_relu_backward);
 }
 
 extern "C" {
