@@ -23,6 +23,10 @@ A first build takes seconds (parsing torch's headers). ``prepare(background=True
 dynamics do in ``auto``) runs it in a thread: eager calls wait for it, while graphs that
 ``torch.compile`` traces meanwhile already call the op, whose first call waits for the build
 (:func:`_wait_for_build`). So the build overlaps a run's first compile instead of preceding it.
+
+The library holds one more op, unrelated to the vehicle: ``quadtorch::mlp_relu``, the policy's ReLU
+MLP forward and backward with torch's vectorised kernels, which :class:`~quadtorch.policies.MLPPolicy`
+calls inside compiled steps with gradients (:func:`fused_mlp`), where inductor writes scalar code.
 """
 from __future__ import annotations
 
