@@ -22,7 +22,7 @@ num_envs: 100          # parallel environments
 iterations: 150        # training iterations (BPTT: one rollout + one gradient step each)
 compile: true          # torch.compile the simulator step (reward, observation, resets); BPTT's with the policy inside
 native: auto           # the full model in a C++ kernel on the CPU (grad=full: with its backward), and the policy's ReLU
-                       # layers in compiled BPTT steps: auto (where a C++ compiler builds it, else the torch code with a
+                       # layers in BPTT's compiled per-step graph: auto (where a C++ compiler builds it, else the torch code with a
                        # warning) | true (required) | false (torch code)
 threads: null          # torch.set_num_threads; null keeps torch's default
 time_limit_s: null     # stop training once its wall time (evaluation excluded) exceeds this

@@ -478,18 +478,20 @@ def test_the_mlp_op_passes_gradcheck_and_refuses_unpaired_layers_by_name():
 
 @pytest.mark.filterwarnings("ignore:Your compiler for AOTAutograd")     # torch's recording backend
 def test_a_compiled_policy_with_gradients_runs_its_layers_as_one_op_each_way():
-    """Traced with a gradient on the CPU, from ``MLP_MIN_ROWS`` rows on, the policy's ReLU layers are
-    one call of the op in the forward graph and one of its backward in the backward graph (no
-    elementwise ReLU code), with the eager values and gradients; with fewer rows, without a
-    gradient, or with another activation the layers are traced as torch's modules."""
+    """``MLPPolicy.forward_fused`` traced with a gradient on the CPU, from ``MLP_MIN_ROWS`` rows on:
+    the ReLU layers are one call of the op in the forward graph and one of its backward in the
+    backward graph (no elementwise ReLU code), with the eager values and gradients; with fewer rows,
+    without a gradient, or with another activation they are traced as torch's modules, as
+    ``forward`` always traces them."""
     from torch._dynamo.testing import AotEagerAndRecordGraphs
 
-    def graphs(p, n, grad=True):
+    def graphs(p, n, grad=True, fused=True):
         x = torch.randn(n, 6, requires_grad=grad)
         torch._dynamo.reset()
         rec = AotEagerAndRecordGraphs()
         with torch.set_grad_enabled(grad):
-            got = torch.compile(lambda x: p(x).sin().sum(), backend=rec, fullgraph=True)(x)
+            call = p.forward_fused if fused else p
+            got = torch.compile(lambda x: call(x).sin().sum(), backend=rec, fullgraph=True)(x)
             want = p(x).sin().sum()
         if grad:
             params = [x, *p.parameters()]
@@ -510,3 +512,5 @@ def test_a_compiled_policy_with_gradients_runs_its_layers_as_one_op_each_way():
                           (_policy(torch.float32, activation="tanh"), n, True)):
         fwd, bwd, _ = graphs(p, rows, grad)
         assert not fwd and not bwd
+    fwd, bwd, _ = graphs(_policy(torch.float32), n, fused=False)
+    assert not fwd and not bwd

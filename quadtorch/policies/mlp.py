@@ -73,11 +73,18 @@ class MLPPolicy(nn.Module):
             head.bias.copy_(self.u_hover.to(head.bias.dtype))
 
     def forward(self, obs: Tensor) -> Tensor:
+        return self.net(obs)
+
+    def forward_fused(self, obs: Tensor) -> Tensor:
+        """:meth:`forward` for a graph whose inductor code is scalar (the compiled per-step BPTT graph
+        on the CPU, :class:`~quadtorch.tasks.runner.Stepper`): the ReLU layers as the native library's
+        op where :func:`~quadtorch.dynamics.native.fused_mlp` allows it, else :meth:`forward`. The
+        same values, the gradients to float rounding."""
         if torch.compiler.is_compiling() and self.activation == "relu":
             layers = list(self.net)
             linears = layers[1 if self._has_inputs else 0::2]         # Linear, ReLU, ..., Linear
             weights, biases = [m.weight for m in linears], [m.bias for m in linears]
-            if native.fused_mlp(obs, (*weights, *biases)):          # a compiled step on the CPU: one C++ op
+            if native.fused_mlp(obs, (*weights, *biases)):
                 return native.mlp_relu(layers[0](obs) if self._has_inputs else obs, weights, biases)
         return self.net(obs)
 
