@@ -326,7 +326,7 @@ class Stepper:
             for _ in range(steps):
                 noise, obs_rand, wind_rand = task.draw_step(n, task.init, generator)
                 state, obs, ret, alive, bad = step(state, obs, ret, alive, bad, noise, obs_rand, wind_rand,
-                                                   policy, grad, cost, self.compiled)
+                                                   policy, grad, cost, fused=self.compiled)
             self._refuse_non_finite(bad)
             return state, ret
         if (why := one_call_refusal(task, grad)) is not None:
@@ -360,7 +360,7 @@ class Stepper:
         (:meth:`window`'s steps, one call each or in its loop). With ``fused`` (the compiled per-step
         graph, scalar code on the CPU) a policy with a ``forward_fused`` runs that one
         (:meth:`~quadtorch.policies.MLPPolicy.forward_fused`: its ReLU layers as one native op; the
-        loop's graph is SIMD code, where the op measured 0.95x, docs/benchmarks.md, session 28)."""
+        loop's graph is SIMD code, where the op was slower: docs/benchmarks.md, session 28)."""
         u = policy.forward_fused(obs) if fused and hasattr(policy, "forward_fused") else policy(obs)
         self.task.check_action(u, obs.shape[0])
         state, obs, r, term, trunc, quad = self.task.step_core(state, u, noise, grad, obs_rand, wind_rand)

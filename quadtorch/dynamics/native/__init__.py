@@ -25,8 +25,9 @@ dynamics do in ``auto``) runs it in a thread: eager calls wait for it, while gra
 (:func:`_wait_for_build`). So the build overlaps a run's first compile instead of preceding it.
 
 The library holds one more op, unrelated to the vehicle: ``quadtorch::mlp_relu``, the policy's ReLU
-MLP forward and backward with torch's vectorised kernels, which :class:`~quadtorch.policies.MLPPolicy`
-calls inside compiled steps with gradients (:func:`fused_mlp`), where inductor writes scalar code.
+MLP forward and backward with torch's vectorised kernels, which
+:meth:`~quadtorch.policies.MLPPolicy.forward_fused` calls in BPTT's compiled per-step graph
+(:func:`fused_mlp`), where inductor writes scalar code.
 """
 from __future__ import annotations
 
@@ -333,14 +334,13 @@ class _MLPReLU(torch.autograd.Function):
     def forward(ctx, x: Tensor, *params: Tensor) -> Tensor:
         n = len(params) // 2
         out = torch.ops.quadtorch.mlp_relu(x, list(params[:n]), list(params[n:]))
-        ctx.save_for_backward(x, *params[:n], *out[1:])
-        ctx.layers = n
+        ctx.save_for_backward(x, *params[:n], *out[1:])     # x, n weights, n - 1 activations
         return out[0]
 
     @staticmethod
     def backward(ctx, grad: Tensor):
         x, *rest = ctx.saved_tensors
-        n = ctx.layers
+        n = (len(rest) + 1) // 2
         return tuple(torch.ops.quadtorch.mlp_relu_backward(grad, x, rest[:n], rest[n:]))
 
 
