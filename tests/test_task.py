@@ -765,6 +765,39 @@ def test_compiled_rollout_agrees_with_the_eager_one():
     assert torch.equal(got.truncated, want.truncated) and torch.equal(want.truncated, torch.full((3,), 2))
 
 
+def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypatch):
+    """A one-call loop (rollout or BPTT window) of at most two environments on the CPU is compiled
+    with every kernel on one thread (its own torch.compile, keyed by the batch size); larger batches
+    and other devices keep inductor's threading, one compile for every size."""
+    from quadtorch.tasks import runner
+    assert runner._loop_options(torch.device("cpu"), rows=2)["cpp.min_chunk_size"] == runner._CPU_SERIAL_CHUNK
+    for device, rows in ((torch.device("cpu"), 3), (torch.device("cpu"), None), (torch.device("cuda"), 1)):
+        assert "cpp.min_chunk_size" not in runner._loop_options(device, rows=rows)
+    seen = []
+
+    class Compiled(Exception):
+        pass
+
+    def spy(fn, dynamic, options):                 # keeps the options; the loop does not run
+        seen.append((fn.__name__, options.get("cpp.min_chunk_size")))
+
+        def stop(*args):
+            raise Compiled
+        return stop
+    monkeypatch.setattr(runner, "_compile", spy)
+    policy = None
+    for n in (1, 1, 2, 3, 5):
+        env = make_task(num_envs=n, grad="simple", seed=0, compile=True)
+        policy = policy or MLPPolicy(env.obs_dim, [16], env.u_hover)
+        with pytest.raises(Compiled):
+            env.rollout(2, policy)
+        with pytest.raises(Compiled):
+            env.stepper.window(env.state, 2, env.generator, policy, "simple")
+    serial = runner._CPU_SERIAL_CHUNK
+    assert seen == [("_rollout_block", serial), ("_window_loop", serial)] * 3 + [("_rollout_block", None),
+                                                                              ("_window_loop", None)] * 2
+
+
 def _window_case(compile: bool, grad: str = "simple"):
     torch.manual_seed(0)
     env = make_task(num_envs=4, grad=grad, randomize=True, seed=2, compile=compile)

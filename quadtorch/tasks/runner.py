@@ -143,13 +143,23 @@ def _step_options(device: torch.device, grad: str | None) -> dict:
 # instead of a BLAS call, whose small-product path runs far below memory speed there; at more rows
 # the BPTT window's backward gained nothing (docs/benchmarks.md, "Levers measured in session 22")
 _CPU_SMALL_PRODUCT_ROWS = 4
+# the one-call loops on the CPU of at most this many rows run every kernel on one thread: a product of
+# one or two rows split over the threads costs more in their start and join than it saves (the
+# rollout at one environment 1.2-1.8x faster, docs/benchmarks.md, "Levers measured in session 29").
+# Inductor runs a kernel on one thread where a thread's share would be under ``cpp.min_chunk_size``
+# iterations: set above the largest kernel of such a loop (a product of 2 x 512 x 512)
+_CPU_SERIAL_ROWS = 2
+_CPU_SERIAL_CHUNK = 1 << 24
 
 
-def _loop_options(device: torch.device, grad: str | None = None, **cpu_options) -> dict:
-    """Inductor options of a one-call loop on ``device`` with gradient mode ``grad``."""
+def _loop_options(device: torch.device, grad: str | None = None, rows: int | None = None, **cpu_options) -> dict:
+    """Inductor options of a one-call loop on ``device`` with gradient mode ``grad``, compiled for
+    batches of ``rows`` environments (``None``: any)."""
     options = _graph_options(device, grad)
     if device.type != "cpu":
         return options
+    if rows is not None and rows <= _CPU_SERIAL_ROWS:
+        cpu_options = {**cpu_options, "cpp.min_chunk_size": _CPU_SERIAL_CHUNK}
     try:     # torch 2.13 reads the pass's threshold from its module, not from the options: set it there
         from torch._inductor.fx_passes import decompose_mem_bound_mm as pass_module
         if hasattr(pass_module, "cpu_max_first_dimension_decomposition"):
@@ -214,11 +224,11 @@ class Stepper:
         self._dynamic = dynamic
         # the compiled functions, each built at its first call: the step core and a window's step
         # (the policy inside), one torch.compile per (function, inductor options) in _compiles, found
-        # through _by_grad per (function, grad mode) (_compiled); the rollout loop; the BPTT window
-        # loops per (grad, cost or not)
+        # through _by_grad per (function, grad mode) (_compiled); the rollout loops per batch class
+        # (_loop_rows); the BPTT window loops per (grad, cost or not, batch class)
         self._compiles: dict = {}
         self._by_grad: dict = {}
-        self._block = None
+        self._blocks: dict = {}
         self._windows: dict = {}
 
     def _compiled(self, fn: Callable, grad: str | None) -> Callable:
@@ -232,6 +242,12 @@ class Stepper:
                 self._compiles[key] = _compile(fn, self._dynamic, options)
             compiled = self._by_grad[(fn.__name__, grad)] = self._compiles[key]
         return compiled
+
+    def _loop_rows(self, n: int) -> int | None:
+        """The batch size a one-call loop of ``n`` environments is compiled for: ``n`` where the loop's
+        options depend on it (:func:`_loop_options`), else ``None`` (one compile for every size, each
+        size its own graph unless ``dynamic``)."""
+        return n if n <= _CPU_SERIAL_ROWS and self.task.device.type == "cpu" else None
 
     def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         return self.task.reset(generator, n, init)
@@ -269,10 +285,14 @@ class Stepper:
             task.check_action(action, n)
         draws = self._draws(n, steps, generator)
         with torch.no_grad():
-            if self.compiled and self._block is None:
-                options = _loop_options(task.device, cpp_wrapper=True)
-                self._block = _compile(self._rollout_block, self._dynamic, options)
-            state, obs, record, bad = (self._block or self._rollout_block)(state, steps, draws, policy, action)
+            loop = self._rollout_block
+            if self.compiled:
+                rows = self._loop_rows(n)
+                if rows not in self._blocks:
+                    options = _loop_options(task.device, rows=rows, cpp_wrapper=True)
+                    self._blocks[rows] = _compile(self._rollout_block, self._dynamic, options)
+                loop = self._blocks[rows]
+            state, obs, record, bad = loop(state, steps, draws, policy, action)
         self._refuse_non_finite(bad)
         return state, obs, record
 
@@ -336,9 +356,9 @@ class Stepper:
         # such as the hover task's reference [N, 0], come back with other strides): the compiled
         # loop guards on strides
         state = map_state(lambda x: x.contiguous() if x.numel() else x.new_empty(x.shape), state)
-        key = (grad, cost is not None)
+        key = (grad, cost is not None, self._loop_rows(n))
         if key not in self._windows:
-            self._windows[key] = _compile(self._window_loop, self._dynamic, _loop_options(task.device, grad))
+            self._windows[key] = _compile(self._window_loop, self._dynamic, _loop_options(task.device, grad, key[2]))
         # the loop's count is a data-dependent size of the stored carries, which inductor compiles
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):
