@@ -144,8 +144,8 @@ def _step_options(device: torch.device, grad: str | None) -> dict:
 # the BPTT window's backward gained nothing (docs/benchmarks.md, "Levers measured in session 22")
 _CPU_SMALL_PRODUCT_ROWS = 4
 # the one-call loops on the CPU of at most this many rows run every kernel on one thread: a product of
-# one or two rows split over the threads costs more in their start and join than it saves (the
-# rollout at one environment 1.2-1.8x faster, docs/benchmarks.md, "Levers measured in session 29").
+# one or two rows split over the threads costs more in their start and join than it saves
+# (docs/benchmarks.md, "Levers measured in session 29": the rollout gains, the BPTT window ties).
 # Inductor runs a kernel on one thread where a thread's share would be under ``cpp.min_chunk_size``
 # iterations: set above the largest kernel of such a loop (a product of 2 x 512 x 512)
 _CPU_SERIAL_ROWS = 2
