@@ -796,6 +796,12 @@ def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypat
     serial = runner._CPU_SERIAL_CHUNK
     assert seen == [("_rollout_block", serial), ("_window_loop", serial)] * 3 + [("_rollout_block", None),
                                                                               ("_window_loop", None)] * 2
+    seen.clear()          # the last stepper (5 rows, compiled for any size) on batches of 1, 3, 1 and 2 rows
+    for n in (1, 3, 1, 2):
+        with pytest.raises(Compiled):
+            env.stepper.rollout(env.stepper.reset(env.generator, n), 2, env.generator, policy)
+    assert seen == [("_rollout_block", serial)] * 2
+    assert sorted(env.stepper._blocks, key=str) == [1, 2, None]
 
 
 def _window_case(compile: bool, grad: str = "simple"):
