@@ -47,14 +47,15 @@ def _variant(loop: str, envs: int, options: dict | None | str, hidden: list[int]
     policy = MLPPolicy(task.obs_dim, hidden, task.u_hover) if loop != "sim" else None
     stepper = task.stepper
     if options != "default":       # in place of the loop the stepper would compile at its first call
-        rows = stepper._loop_rows(envs)       # the key under which the stepper finds its loop for this batch
-        if loop == "window":
-            stepper._windows[(mode, False, rows)] = torch.compile(stepper._window_loop, dynamic=False, options=options)
+        if loop == "window":             # under the keys the stepper looks its loops up by
+            stepper._windows[stepper._window_key(mode, False, envs)] = torch.compile(
+                stepper._window_loop, dynamic=False, options=options)
         elif loop == "step-window":
             stepper._by_grad[("_window_step", mode)] = torch.compile(stepper._window_step, dynamic=False,
                                                                     options=options)
         else:
-            stepper._blocks[rows] = torch.compile(stepper._rollout_block, dynamic=False, options=options)
+            stepper._blocks[stepper._loop_rows(envs)] = torch.compile(stepper._rollout_block, dynamic=False,
+                                                                      options=options)
     rollout = make_rollout(task, policy, mode, steps, "step" if loop == "step-window" else "block")
 
     def once() -> tuple[float, torch.Tensor]:

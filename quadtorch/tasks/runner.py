@@ -249,6 +249,11 @@ class Stepper:
         size its own graph unless ``dynamic``)."""
         return n if n <= _CPU_SERIAL_ROWS and self.task.device.type == "cpu" else None
 
+    def _window_key(self, grad: str, cost: bool, n: int) -> tuple:
+        """Where :meth:`window` keeps its compiled loop of gradient mode ``grad`` (with a cost or not)
+        for ``n`` environments: one loop per key in ``_windows``."""
+        return grad, cost, self._loop_rows(n)
+
     def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         return self.task.reset(generator, n, init)
 
@@ -356,9 +361,10 @@ class Stepper:
         # such as the hover task's reference [N, 0], come back with other strides): the compiled
         # loop guards on strides
         state = map_state(lambda x: x.contiguous() if x.numel() else x.new_empty(x.shape), state)
-        key = (grad, cost is not None, self._loop_rows(n))
+        key = self._window_key(grad, cost is not None, n)
         if key not in self._windows:
-            self._windows[key] = _compile(self._window_loop, self._dynamic, _loop_options(task.device, grad, key[2]))
+            self._windows[key] = _compile(self._window_loop, self._dynamic,
+                                          _loop_options(task.device, grad, rows=self._loop_rows(n)))
         # the loop's count is a data-dependent size of the stored carries, which inductor compiles
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):
