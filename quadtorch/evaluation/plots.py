@@ -8,6 +8,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
 
 from quadtorch.evaluation.evaluate import EvalResult  # noqa: E402
 
@@ -28,9 +29,11 @@ def trajectory_figure(result: EvalResult, goal: Sequence[float], dt: float, titl
     for i in range(k):
         color = "tab:red" if crashed[i] else "tab:blue"
         ax3.plot(pos[:, i, 0], pos[:, i, 1], pos[:, i, 2], color=color, lw=0.8, alpha=0.8)
-        ax3.scatter(pos[0, i, 0], pos[0, i, 1], pos[0, i, 2], color="k", s=6)
         ax2.plot(pos[:, i, 0], pos[:, i, 1], color=color, lw=0.8, alpha=0.8)
-        ax2.scatter(pos[0, i, 0], pos[0, i, 1], color="k", s=6)
+    # the starts as one scatter per axes, the episodes' errors below as one collection: one artist
+    # instead of one per episode, which is most of what drawing the figure cost
+    ax3.scatter(pos[0, :, 0], pos[0, :, 1], pos[0, :, 2], color="k", s=6, depthshade=False)
+    ax2.scatter(pos[0, :, 0], pos[0, :, 1], color="k", s=6)
     moving = result.tracking and result.targets is not None
     if moving:                                         # the reference of every plotted episode, dashed
         ref = result.targets.numpy()
@@ -45,7 +48,8 @@ def trajectory_figure(result: EvalResult, goal: Sequence[float], dt: float, titl
         ax2.scatter(goal[0], goal[1], color="tab:green", marker="*", s=120, zorder=5)
     ax2.set_xlabel("x [m]"); ax2.set_ylabel("y [m]"); ax2.set_aspect("equal", adjustable="datalim")
     ax2.set_title("top-down")
-    ax1.plot(t, err, color="tab:blue", lw=0.3, alpha=0.15)
+    ax1.add_collection(LineCollection(np.stack(np.broadcast_arrays(t[None, :], err.T), axis=-1),
+                                      colors="tab:blue", linewidths=0.3, alpha=0.15))
     ax1.plot(t, np.median(err, axis=1), color="k", lw=2, label="median")
     ax1.plot(t, np.percentile(err, 90, axis=1), color="k", lw=1, ls="--", label="90th percentile")
     ax1.set_yscale("log"); ax1.set_xlabel("time [s]")
