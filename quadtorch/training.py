@@ -7,6 +7,7 @@ TorchScript controller, see :class:`quadtorch.policies.ExportedPolicy`).
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -380,6 +381,7 @@ class Run:
     """One training run; :meth:`train` returns the summary that ends up in ``summary.json``."""
 
     def __init__(self, cfg: DictConfig, out_dir: str | Path):
+        started = time.perf_counter()
         validate_config(cfg)
         check_memory(cfg)
         self.resume = None
@@ -411,7 +413,10 @@ class Run:
         self.eval_time = 0.0
         self.algo_time = 0.0           # this run's own training loop (the curve's wall time adds the earlier phases)
         self.bar = None
-        self._started = time.perf_counter()
+        # this process's time in the phases the summary reports besides training, evaluation, video and
+        # export (figures: the trajectory plots, TensorBoard's and the PNGs)
+        self.phase_time = {"setup": time.perf_counter() - started, "figure": 0.0, "checkpoint": 0.0}
+        self._started = started
 
     # ------------------------------------------------------------------ helpers
     def _tb(self):
@@ -442,10 +447,20 @@ class Run:
                 self.log(f"eval/{k}", v, self.env_steps)
             res.long = long  # type: ignore[attr-defined]
         if final or len(self.curve) % 5 == 1:
-            fig = trajectory_figure(res, self.task.goal.tolist(), self.task.dt,
-                                    f"iteration {self.iteration}: return {res.mean_return:.2f}")
-            self._tb().add_figure("eval/trajectories", fig, self.env_steps)
+            with self._timed("figure"):
+                fig = trajectory_figure(res, self.task.goal.tolist(), self.task.dt,
+                                        f"iteration {self.iteration}: return {res.mean_return:.2f}")
+                self._tb().add_figure("eval/trajectories", fig, self.env_steps)
         return res
+
+    @contextlib.contextmanager
+    def _timed(self, phase: str):
+        """Add the block's wall time to ``phase_time[phase]``."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.phase_time[phase] += time.perf_counter() - t0
 
     def _write_curve(self) -> None:
         path = self.out / "curve.csv"
@@ -458,12 +473,13 @@ class Run:
         os.replace(tmp, path)
 
     def _checkpoint(self, algo) -> None:
-        save_checkpoint(self.out / "checkpoint.pt", {
-            "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
-            "curve": self.curve, "algorithm": algo.state_dict(), "torch_rng": torch.get_rng_state(),
-            "eval_time": self.eval_time, "algo_time": self.algo_time,
-            "pretrain": self.pretrain_info, "config": OmegaConf.to_container(self.cfg, resolve=True),
-        })
+        with self._timed("checkpoint"):
+            save_checkpoint(self.out / "checkpoint.pt", {
+                "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
+                "curve": self.curve, "algorithm": algo.state_dict(), "torch_rng": torch.get_rng_state(),
+                "eval_time": self.eval_time, "algo_time": self.algo_time,
+                "pretrain": self.pretrain_info, "config": OmegaConf.to_container(self.cfg, resolve=True),
+            })
 
     def _init_policy(self, path: str) -> None:
         """``init_policy``: the network of another BPTT run (same observation and network), then
@@ -670,14 +686,19 @@ class Run:
                 self._checkpoint(algo)
         return self._finish(algo, last_eval, compile_time)
 
+    def _plot(self, res: EvalResult, name: str, title: str = "") -> None:
+        with self._timed("figure"):
+            save_figure(trajectory_figure(res, self.task.goal.tolist(), self.task.dt, title), str(self.out / name))
+
     def _finish(self, algo, res: EvalResult, compile_time: float) -> dict[str, Any]:
         cfg = self.cfg
-        long = getattr(res, "long", None) or self.evaluator.run(algo.act, seconds=float(cfg.eval.long_seconds))
-        save_figure(trajectory_figure(res, self.task.goal.tolist(), self.task.dt), str(self.out / "trajectories.png"))
-        save_figure(trajectory_figure(long, self.task.goal.tolist(), self.task.dt,
-                                      f"{long.seconds:.0f} s evaluation: return {long.mean_return:.2f}, "
-                                      f"success {100 * long.success_rate:.0f}%"),
-                    str(self.out / "trajectories_10s.png"))
+        long = getattr(res, "long", None)
+        if long is None:
+            long = self.evaluator.run(algo.act, seconds=float(cfg.eval.long_seconds))
+            self.eval_time += long.wall_time_s
+        self._plot(res, "trajectories.png")
+        self._plot(long, "trajectories_10s.png", f"{long.seconds:.0f} s evaluation: return {long.mean_return:.2f}, "
+                                                 f"success {100 * long.success_rate:.0f}%")
         video, started = None, time.perf_counter()
         if cfg.eval.get("video", False):
             video = str(trajectory_video(long, self.out / "trajectories_10s.mp4", self.task.dt,
@@ -690,11 +711,10 @@ class Run:
         if cfg.eval.get("throw", False):
             throw = self.evaluator.run(algo.act, seconds=float(cfg.eval.long_seconds), init="throw")
             self.eval_time += throw.wall_time_s
-            save_figure(trajectory_figure(throw, self.task.goal.tolist(), self.task.dt,
-                                          f"{throw.seconds:.0f} s from throws: success {100 * throw.success_rate:.0f}%, "
-                                          f"crashes {100 * throw.crash_rate:.0f}%, stable after "
-                                          f"{throw.settle_time_quantile(0.5):.2f} s (median)"),
-                        str(self.out / "trajectories_throw.png"))
+            self._plot(throw, "trajectories_throw.png",
+                       f"{throw.seconds:.0f} s from throws: success {100 * throw.success_rate:.0f}%, "
+                       f"crashes {100 * throw.crash_rate:.0f}%, stable after "
+                       f"{throw.settle_time_quantile(0.5):.2f} s (median)")
         summary = {
             "algo": cfg.algo.name, "obs": cfg.obs.type, "seed": int(cfg.seed), "num_envs": int(cfg.num_envs),
             "iterations": self.iteration, "env_steps": self.env_steps, "wall_time_s": round(self.wall_time, 3),
@@ -718,6 +738,7 @@ class Run:
                 summary["deploy"] = export_all(load_exported(summary["policy"]), self.out, list(cfg.export_formats))
             summary["export_time_s"] = round(time.perf_counter() - started, 3)
         summary["eval_time_s"] = round(self.eval_time, 3)
+        summary.update({f"{k}_time_s": round(v, 3) for k, v in self.phase_time.items()})
         summary["total_time_s"] = round(time.perf_counter() - self._started, 3)   # this process, from Run()
         tmp = self.out / "summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2))

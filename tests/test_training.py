@@ -48,6 +48,10 @@ def test_bptt_short_run_learns_and_writes_outputs(tmp_path):
     for key in ("final_eval_return", "success_rate", "crash_rate", "env_steps", "wall_time_s", "algo", "obs",
                 "video_time_s", "export_time_s"):
         assert key in summary
+    # every phase timed, none twice: the phases sum to at most the process's time since Run()
+    phases = [summary[f"{k}_time_s"] for k in ("setup", "compile", "bptt", "eval", "figure", "video", "export",
+                                               "checkpoint")]
+    assert all(t > 0 for t in phases) and sum(phases) <= summary["total_time_s"], summary
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk["algo"] == "bptt" and on_disk["obs"] == "state"
     for name in ("trajectories.png", "trajectories_10s.png", "trajectories_10s.mp4", "checkpoint.pt", "policy.pt",
