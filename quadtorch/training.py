@@ -413,8 +413,8 @@ class Run:
         self.eval_time = 0.0
         self.algo_time = 0.0           # this run's own training loop (the curve's wall time adds the earlier phases)
         self.bar = None
-        # this process's time in the phases the summary reports besides training, evaluation, video and
-        # export (figures: the trajectory plots, TensorBoard's and the PNGs)
+        # this process's time in the phases the summary reports besides compile, training and evaluation
+        # (figures: the trajectory plots, TensorBoard's and the PNGs); video and export join where they run
         self.phase_time = {"setup": time.perf_counter() - started, "figure": 0.0, "checkpoint": 0.0}
         self._started = started
 
@@ -460,7 +460,7 @@ class Run:
         try:
             yield
         finally:
-            self.phase_time[phase] += time.perf_counter() - t0
+            self.phase_time[phase] = self.phase_time.get(phase, 0.0) + time.perf_counter() - t0
 
     def _write_curve(self) -> None:
         path = self.out / "curve.csv"
@@ -699,14 +699,14 @@ class Run:
         self._plot(res, "trajectories.png")
         self._plot(long, "trajectories_10s.png", f"{long.seconds:.0f} s evaluation: return {long.mean_return:.2f}, "
                                                  f"success {100 * long.success_rate:.0f}%")
-        video, started = None, time.perf_counter()
+        video = None
         if cfg.eval.get("video", False):
-            video = str(trajectory_video(long, self.out / "trajectories_10s.mp4", self.task.dt,
-                                         self.task.goal.tolist(), fps=int(cfg.eval.video_fps),
-                                         envs=int(cfg.eval.video_envs), camera=self.task.camera,
-                                         points=self.task.feature_points))
-            tensorboard_video(self._tb(), "eval/video_10s", video, self.env_steps)
-        video_time = time.perf_counter() - started
+            with self._timed("video"):
+                video = str(trajectory_video(long, self.out / "trajectories_10s.mp4", self.task.dt,
+                                             self.task.goal.tolist(), fps=int(cfg.eval.video_fps),
+                                             envs=int(cfg.eval.video_envs), camera=self.task.camera,
+                                             points=self.task.feature_points))
+                tensorboard_video(self._tb(), "eval/video_10s", video, self.env_steps)
         throw = None
         if cfg.eval.get("throw", False):
             throw = self.evaluator.run(algo.act, seconds=float(cfg.eval.long_seconds), init="throw")
@@ -728,15 +728,15 @@ class Run:
             **({"task": self.task.name, **{k: v for k, v in {**res.metrics(), **long.metrics("_10s")}.items()
                                            if k.startswith("tracking_")}} if self.task.moving_target else {}),
             **({} if throw is None else throw.metrics("_throw")),
-            **({} if video is None else {"video": video, "video_time_s": round(video_time, 3)}),
+            **({} if video is None else {"video": video}),
             **self.pretrain_info,
         }
         if cfg.export:
-            started = time.perf_counter()
-            summary["policy"] = export_policy(algo.policy, self.task, str(self.out / "policy.pt"))
-            if cfg.get("export_formats"):
-                summary["deploy"] = export_all(load_exported(summary["policy"]), self.out, list(cfg.export_formats))
-            summary["export_time_s"] = round(time.perf_counter() - started, 3)
+            with self._timed("export"):
+                summary["policy"] = export_policy(algo.policy, self.task, str(self.out / "policy.pt"))
+                if cfg.get("export_formats"):
+                    summary["deploy"] = export_all(load_exported(summary["policy"]), self.out,
+                                                   list(cfg.export_formats))
         summary["eval_time_s"] = round(self.eval_time, 3)
         summary.update({f"{k}_time_s": round(v, 3) for k, v in self.phase_time.items()})
         summary["total_time_s"] = round(time.perf_counter() - self._started, 3)   # this process, from Run()
