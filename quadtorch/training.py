@@ -322,6 +322,7 @@ def resume_changes(stored: dict, cfg: DictConfig) -> list[str]:
     old.setdefault("init_policy", None)  # stored before fine-tuning: started from a fresh network
     if old.get("algo.name") == "bptt":
         old.setdefault("algo.loop", "step")  # stored before the one-call window: one call per step
+        old.setdefault("algo.chunk", 1)      # stored before chunks: one compiled call per step
     if "teacher.enabled" in old and "teacher.enabled" in new and "teacher.warm_start.enabled" not in old:
         old["teacher.warm_start.enabled"] = False        # stored before the teacher's warm start
         for key in ("teacher.warm_start.iterations", "teacher.warm_start.lr"):   # (unused when off)

@@ -216,6 +216,20 @@ def test_sim_speed_runs_every_mode_and_prints_the_ratios(tmp_path, capsys):
     assert json.loads((tmp_path / "speed.json").read_text())[0]["steps"] == 4
 
 
+def test_sim_speed_passes_the_bptt_chunk_and_refuses_it_with_the_block_loop(tmp_path, capsys):
+    from quadtorch.bench.sim_speed import main
+
+    rows = main(["--envs", "2", "--steps", "4", "--repeats", "1", "--no-compile", "--hidden", "16",
+                 "--modes", "simple,rollout", "--bptt-chunk", "2", "--json", str(tmp_path / "speed.json")])
+    assert all(r["steps_per_s"] > 0 for r in rows)
+    stored = {r["mode"]: r["chunk"] for r in json.loads((tmp_path / "speed.json").read_text())}
+    assert stored == {"simple": 2, "rollout": 1}         # the gradient-free modes have no chunks
+    for bad in (["--bptt-chunk", "0"], ["--bptt-chunk", "2", "--bptt-loop", "block"]):
+        with pytest.raises(SystemExit):
+            main(["--envs", "2", "--modes", "simple", "--no-compile", *bad])
+    assert "--bptt-chunk" in capsys.readouterr().err
+
+
 def test_compare_options_times_two_compiles_of_a_loop_in_turns(capsys):
     """A: the rollout loop with BLAS products; B: the stepper's own options, whose products of 3
     rows are inductor's loops on the CPU. The two compute the same returns to rounding."""

@@ -92,6 +92,19 @@ def test_a_checkpoint_from_before_the_window_loop_resumes_one_call_per_step_only
     assert resume_changes(stored, load_config(["algo.loop=block"])) == ["algo.loop: 'step' -> 'block'"]
 
 
+def test_a_checkpoint_from_before_chunks_resumes_one_call_per_step_only():
+    """BPTT runs stored before `algo.chunk` ran one compiled call per step: resuming one with chunks
+    would change its numbers by rounding, so only algo.chunk=1 is unchanged."""
+    from omegaconf import OmegaConf
+
+    from quadtorch.training import resume_changes
+
+    stored = OmegaConf.to_container(load_config([]), resolve=True)
+    del stored["algo"]["chunk"]
+    assert resume_changes(stored, load_config([])) == []
+    assert resume_changes(stored, load_config(["algo.chunk=10"])) == ["algo.chunk: 1 -> 10"]
+
+
 def test_init_policy_starts_from_a_runs_weights_and_this_runs_task(tmp_path, short_run):
     """Fine-tuning: the network's weights come from the checkpoint, the buffers (the hover command
     of this vehicle) from this run's task, and nothing else (optimizer, counters) carries over."""

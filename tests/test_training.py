@@ -160,6 +160,8 @@ def test_obs_specific_defaults():
     ("dtype=float16", "dtype"), ("policy.hidden=[]", "policy.hidden"), ("algo.grad=none", "algo.grad"),
     ("algo.lr=-1.0", "algo.lr"), ("task.delay=0.0305", "task.delay"), ("quadrotor.mass=-1", "quadrotor.mass"),
     ("algo.lr_schedule=linear", "algo.lr_schedule"), ("algo.loop=blocks", "algo.loop"), ("resume=/nonexistent/ckpt.pt", "resume"),
+    ("algo.chunk=0", "algo.chunk"), ("algo.chunk=7", "algo.chunk"), ("algo.chunk=2.5", "algo.chunk"),
+    ("algo.loop=block algo.chunk=10", "algo.chunk"),
     ("compile=no", "compile"), ("task.randomize=off", "task.randomize"), ("progress=nope", "progress"),
     ("eval.throw=1", "eval.throw"),
     ("obs=features teacher.warm_start.enabled=yes", "teacher.warm_start.enabled"),
@@ -180,6 +182,15 @@ def test_block_loop_with_full_gradients_through_the_torch_code_fails_at_start(tm
     with native.using(native.mode()), pytest.raises(ConfigError) as e:
         Run(_cfg("compile=true", "native=false", "algo.loop=block", grad), tmp_path).train()
     assert str(e.value).startswith("algo.loop: block: a compiled one-call window with grad=full"), str(e.value)
+
+
+def test_chunks_with_full_gradients_through_the_torch_code_fail_at_start(tmp_path):
+    """algo.chunk above 1, compiled, with grad=full through the torch code (native=false, or off the
+    CPU) is refused before training, naming the key."""
+    from quadtorch.dynamics import native
+    with native.using(native.mode()), pytest.raises(ConfigError) as e:
+        Run(_cfg("compile=true", "native=false", "algo.chunk=10", "algo.grad_full_from=3"), tmp_path).train()
+    assert str(e.value).startswith("algo.chunk: 10: compiled chunks with grad=full"), str(e.value)
 
 
 def test_unknown_key_fails_in_train_py(tmp_path):

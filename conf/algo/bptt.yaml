@@ -15,4 +15,6 @@ boundary:               # auxiliary training cost dt * weight * sum relu(1 - d /
   margin: 0.5           # m
 loop: step              # step: one compiled call per policy step | block: the whole window as one compiled
                         # loop, forward and backward (faster at small batches, longer to compile; docs/benchmarks.md)
+chunk: 1                # loop=step, compiled: policy steps per compiled call (must divide the window); above 1 the
+                        # steps are one region compiled once: less overhead per step, a longer compile (docs/benchmarks.md)
 window: null            # BPTT window in policy steps; null = the training episode (task.episode_steps)

@@ -12,7 +12,8 @@ from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state
-from quadtorch.tasks.runner import Stepper, episode_generator, later_step_flags, one_call_refusal, with_requires_grad
+from quadtorch.tasks.runner import (Stepper, chunk_refusal, episode_generator, later_step_flags, one_call_refusal,
+                                    with_requires_grad)
 
 
 def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key: str = "algo.lr_schedule"):
@@ -79,12 +80,25 @@ class BPTT:
         self.loop = a.get("loop", "step")
         if self.loop not in ("step", "block"):
             raise ConfigError("algo.loop", f"must be 'step' or 'block', got {self.loop!r}")
+        # with loop=step, compiled: policy steps per compiled call (1: one call per step)
+        self.chunk = a.get("chunk", 1)
+        if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
+            raise ConfigError("algo.chunk", f"must be a whole number of steps of at least 1, got {self.chunk!r}")
+        if self.chunk > 1 and self.loop != "step":
+            raise ConfigError("algo.chunk", f"{self.chunk} steps per call needs algo.loop=step (block runs the whole window)")
+        if self.window % self.chunk:
+            # a shorter last chunk would be compiled once more
+            raise ConfigError("algo.chunk", f"must divide the window of {self.window} steps, got {self.chunk}")
         # the gradient modes this run trains with (full too from grad_full_from on)
         self.modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
         if self.loop == "block" and cfg.compile:
             for grad in self.modes:
                 if (why := one_call_refusal(task, grad)) is not None:
                     raise ConfigError("algo.loop", f"block: {why}: use one call per step (algo.loop=step)")
+        if self.chunk > 1 and cfg.compile:
+            for grad in self.modes:
+                if (why := chunk_refusal(task, grad)) is not None:
+                    raise ConfigError("algo.chunk", f"{self.chunk}: {why}: use one call per step (algo.chunk=1)")
         self.grad_clip = None if a.get("grad_clip") is None else float(a.grad_clip)
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ConfigError("algo.grad_clip", f"must be positive or null, got {self.grad_clip}")
@@ -130,10 +144,10 @@ class BPTT:
         if self.stepper.compiled:
             state = self._like_later_steps(state, grad)
         # the window's steps with automatic resets from our generator, each return summed until its
-        # episode ends: one compiled call per step, or all of them as one (algo.loop=block)
+        # episode ends: one compiled call per step (or per algo.chunk steps), or all of them as one (algo.loop=block)
         cost = self.boundary_cost if self.boundary_weight > 0 else None
         self.state, ret = self.stepper.window(state, self.window if steps is None else steps, self.generator, policy,
-                                              grad, cost, one_call=self.loop == "block")
+                                              grad, cost, one_call=self.loop == "block", chunk=self.chunk)
         return ret
 
     def _like_later_steps(self, state: TaskState, grad: str) -> TaskState:
@@ -147,8 +161,8 @@ class BPTT:
     def warmup(self) -> None:
         """Run the compiled step forward and backward once per gradient mode (no parameter update)."""
         rng = self.generator.get_state()
-        # a block window is compiled for its length: warm up with the whole window (else two steps)
-        steps = self.window if self.loop == "block" else 2
+        # a block window is compiled for its length: warm up with the whole window (else two calls)
+        steps = self.window if self.loop == "block" else 2 * self.chunk
         for mode in self.modes:
             ret = self.rollout(steps=steps, grad=mode)
             (-ret.mean()).backward()

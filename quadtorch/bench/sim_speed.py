@@ -21,7 +21,8 @@ steps in one compiled loop, the policy inside: what a gradient-free rollout can 
 ``--loop step`` calls the step once per policy step, as PPO and the evaluator do. ``--bptt-loop``
 is the BPTT modes' choice, BPTT's ``algo.loop``: ``step`` (default: ``Stepper.window`` with one
 compiled call per step, the policy inside, as BPTT trains) or ``block`` (the window as one call,
-one compiled loop forward and backward).
+one compiled loop forward and backward); ``--bptt-chunk K`` with ``step`` runs K steps per compiled
+call, BPTT's ``algo.chunk``.
 
 Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
 the default config, after warm-up runs that trigger ``torch.compile``; the median of
@@ -125,7 +126,8 @@ def make_task(envs: int, mode: str, device: torch.device, dtype: torch.dtype, co
     return TaskEnv(task, seed=seed, compile=compile, dynamic=dynamic)
 
 
-def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int, loop: str = "block"):
+def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int, loop: str = "block",
+                 chunk: int = 1):
     hover = task.u_hover.expand(task.num_envs, 4).clone()
     params = list(policy.parameters()) if policy is not None else []
     flags = None
@@ -142,7 +144,8 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int,
             ret, one_by_one = record.reward, 0
         elif mode in DIFFERENTIABLE_MODES:   # BPTT's window (Stepper.window): one call, or one call per step
             start = with_requires_grad(task.state, flags)
-            task.state, ret = task.stepper.window(start, steps, task.generator, policy, mode, one_call=loop == "block")
+            task.state, ret = task.stepper.window(start, steps, task.generator, policy, mode, one_call=loop == "block",
+                                                  chunk=chunk)
             one_by_one = 0
         for _ in range(one_by_one):
             if mode in POLICY_MODES:           # the network alone, on the same observations
@@ -165,12 +168,12 @@ def make_rollout(task: TaskEnv, policy: MLPPolicy | None, mode: str, steps: int,
 
 
 def run_cell(envs: int, mode: str, device: torch.device, dtype: torch.dtype, steps: int, repeats: int,
-             compile: bool, hidden: list[int], dynamic: bool = False, loop: str = "block") -> dict:
+             compile: bool, hidden: list[int], dynamic: bool = False, loop: str = "block", chunk: int = 1) -> dict:
     task = make_task(envs, mode, device, dtype, compile, dynamic=dynamic)
     policy = None
     if mode != "sim":
         policy = MLPPolicy(task.obs_dim, hidden, task.u_hover).to(device=device, dtype=dtype)
-    rollout = make_rollout(task, policy, mode, steps, loop)
+    rollout = make_rollout(task, policy, mode, steps, loop, chunk)
     ctx = torch.no_grad() if mode in ("sim", "rollout", "policy") else torch.enable_grad()
     with ctx:
         t0 = time.perf_counter()
@@ -253,6 +256,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--bptt-loop", default="step", choices=("block", "step"),
                     help="the BPTT modes: one call per step (BPTT's default) or the window as one call "
                          "(Stepper.window, BPTT's algo.loop=block)")
+    ap.add_argument("--bptt-chunk", type=int, default=1,
+                    help="with --bptt-loop step: policy steps per compiled call (BPTT's algo.chunk; 1: one per step)")
     ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
                     help="the full model's gradient-free intervals in the C++ kernel (the config key native)")
     args = ap.parse_args(argv)
@@ -267,6 +272,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         if m not in MODES:
             ap.error(f"--modes: unknown mode {m!r}; choose from {MODES}")
     hidden = [int(x) for x in args.hidden.split(",") if x]
+    if args.bptt_chunk < 1 or (args.bptt_chunk > 1 and args.bptt_loop != "step"):
+        ap.error(f"--bptt-chunk: at least 1, and above 1 only with --bptt-loop step, got {args.bptt_chunk}")
     machine = machine_description(device)
     rows = []
 
@@ -277,7 +284,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         for m in modes:
             try:
                 r = run_cell(n, m, device, dtype, args.steps, args.repeats, args.compile, hidden, args.dynamic,
-                             cell_loop(m))
+                             cell_loop(m), args.bptt_chunk if m in DIFFERENTIABLE_MODES else 1)
             except (torch.OutOfMemoryError, MemoryError, RuntimeError) as e:  # noqa: PERF203
                 if "memory" not in str(e).lower() and not isinstance(e, (torch.OutOfMemoryError, MemoryError)):
                     raise
@@ -294,7 +301,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
             json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(), steps=args.steps,
-                            loop=cell_loop(r["mode"]))
+                            loop=cell_loop(r["mode"]),
+                            chunk=args.bptt_chunk if r["mode"] in DIFFERENTIABLE_MODES else 1)
                        for r in rows], f, indent=2)
         os.replace(tmp, args.json)
     return rows

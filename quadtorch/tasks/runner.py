@@ -184,6 +184,24 @@ def one_call_refusal(task: HoverTask, grad: str) -> str | None:
     return None
 
 
+def chunk_refusal(task: HoverTask, grad: str) -> str | None:
+    """Why compiled chunks of a BPTT window (:meth:`Stepper.window` with ``chunk`` above 1) cannot
+    run on ``task`` with gradient mode ``grad``, ``None`` where they can: with grad=full through the
+    full model's torch code (off the CPU, or ``native=false``) the chunk's region would hold the full
+    model's own regions, whose backward inductor misplans in torch 2.13 unless it compiles without
+    buffer reuse (``full.GRAD_COMPILE_OPTIONS``); that combination is not measured, so it is refused."""
+    if grad == "full" and not native.runs_on(task.device, task.dtype):
+        return "compiled chunks with grad=full need the C++ kernel's backward (the CPU, float32/64, native auto or true)"
+    return None
+
+
+def _one_layout(state: TaskState) -> TaskState:
+    """``state`` in one memory layout for every start (a fresh state or the last window's, whose empty
+    fields, such as the hover task's reference ``[N, 0]``, come back with other strides): a compiled
+    loop or chunk guards on strides."""
+    return map_state(lambda x: x.contiguous() if x.numel() else x.new_empty(x.shape), state)
+
+
 def _rerun_on_failed_build(fn: Callable) -> Callable:
     """``fn`` (compiled), called once more where its graph, traced during the C++ kernel's background
     build, called the kernel and the build failed (:class:`native.BuildFailed`): the second call
@@ -230,6 +248,7 @@ class Stepper:
         self._by_grad: dict = {}
         self._blocks: dict = {}
         self._windows: dict = {}
+        self._chunks: dict = {}
 
     def _compiled(self, fn: Callable, grad: str | None) -> Callable:
         """``fn`` (a method of the task or of this stepper) compiled with the step options of gradient
@@ -318,7 +337,7 @@ class Stepper:
         return tree_unflatten([None if c[0] is None else torch.stack(c) for c in columns], spec)
 
     def window(self, state: TaskState, steps: int, generator: torch.Generator, policy: Callable[[Tensor], Tensor],
-               grad: str, cost: Callable[[Tensor], Tensor] | None = None, one_call: bool = True
+               grad: str, cost: Callable[[Tensor], Tensor] | None = None, one_call: bool = True, chunk: int = 1
                ) -> tuple[TaskState, Tensor]:
         """A BPTT window: ``steps`` policy steps with gradients of mode ``grad`` and automatic resets;
         returns the final state and each environment's differentiable return ``[N]``, its rewards
@@ -333,13 +352,27 @@ class Stepper:
         loop as :meth:`rollout` draws them. Pass ``state`` with the ``requires_grad`` flags a step's
         output has (:func:`with_requires_grad`): every step then runs one compiled variant. A
         non-finite action is refused after the window, naming its environments; a compiled one-call
-        window that cannot compile (:func:`one_call_refusal`) is refused before it starts."""
+        window that cannot compile (:func:`one_call_refusal`) is refused before it starts.
+
+        With ``one_call=False`` and ``chunk`` above 1, compiled, each call runs ``chunk`` steps (the
+        last call the rest): one graph whose steps are one region that inductor compiles once
+        (:meth:`_chunk_graph`), with the values of one call per step to float rounding. Fewer calls
+        cost less of torch.compile's fixed overhead per step; the region's compile costs more
+        (docs/benchmarks.md, "Levers measured in session 32"). Eager, ``chunk`` changes nothing."""
         task = self.task
         n, steps = state.t.shape[0], int(steps)
         if steps < 1:
             raise ValueError(f"steps: must be at least 1, got {steps}")
         if grad not in DIFFERENTIABLE_MODES:
             raise ValueError(f"grad: a window needs simulator gradients, one of {DIFFERENTIABLE_MODES}, got {grad!r}")
+        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+            raise ValueError(f"chunk: must be a whole number of steps of at least 1, got {chunk!r}")
+        if chunk > 1 and one_call:
+            raise ValueError(f"chunk: {chunk} steps per call needs one_call=False (one_call runs the whole window)")
+        if self.compiled and chunk > 1:
+            if (why := chunk_refusal(task, grad)) is not None:
+                raise ValueError(f"chunk: {why}: use one call per step (chunk=1)")
+            return self._window_chunks(state, steps, generator, policy, grad, cost, chunk)
         if not (self.compiled and one_call):
             step = self._compiled(self._window_step, grad) if self.compiled else self._window_step
             obs = task.observe(state)
@@ -357,10 +390,7 @@ class Stepper:
         if (why := one_call_refusal(task, grad)) is not None:
             raise ValueError(f"one_call: {why}: use one call per step (one_call=False)")
         draws = self._draws(n, steps, generator)
-        # one memory layout for every start (a fresh state or the last window's, whose empty fields,
-        # such as the hover task's reference [N, 0], come back with other strides): the compiled
-        # loop guards on strides
-        state = map_state(lambda x: x.contiguous() if x.numel() else x.new_empty(x.shape), state)
+        state = _one_layout(state)
         key = self._window_key(grad, cost is not None, n)
         if key not in self._windows:
             self._windows[key] = _compile(self._window_loop, self._dynamic,
@@ -377,6 +407,61 @@ class Stepper:
         (a non-finite action somewhere in a loop), where the task checks actions."""
         if self.task.check_finite and bool(bad.any()):
             raise NonFiniteError(f"action: NaN or Inf in environments {bad.nonzero().flatten().tolist()[:10]}")
+
+    def _window_chunks(self, state: TaskState, steps: int, generator: torch.Generator, policy, grad: str, cost,
+                       chunk: int) -> tuple[TaskState, Tensor]:
+        """:meth:`window`'s compiled steps, ``chunk`` per call (:meth:`_chunk_graph`); each step's
+        random numbers drawn as :meth:`step` draws them, a chunk's before its call."""
+        task = self.task
+        n = state.t.shape[0]
+        state = _one_layout(state)
+        obs = task.observe(state)
+        ret = obs.new_zeros(n).requires_grad_()     # as a later step's return: one variant of the region
+        alive = torch.ones(n, dtype=torch.bool, device=obs.device)
+        bad = torch.zeros(n, dtype=torch.bool, device=obs.device)
+        carry, spec = tree_flatten((state, obs, ret, alive, bad))
+        done = 0
+        while done < steps:
+            draws = [task.draw_step(n, task.init, generator) for _ in range(min(chunk, steps - done))]
+            leaves, draw_spec = tree_flatten(draws[0])
+            # the draws are nested tuples: a plain walk after the first (a pytree flatten costs more)
+            flat = (tuple(leaves), *(tuple(_tuple_leaves(d, [])) for d in draws[1:]))
+            carry = self._chunk_graph(policy, grad, cost, spec, draw_spec)(tuple(carry), flat)
+            done += len(draws)
+        state, _, ret, _, bad = tree_unflatten(list(carry), spec)
+        self._refuse_non_finite(bad)
+        return state, ret
+
+    def _chunk_graph(self, policy, grad: str, cost, spec, draw_spec) -> Callable:
+        """The compiled function of :meth:`_window_chunks`: ``(carry, draws) -> carry`` over the
+        window's flattened carry (the state, the observation, the return, the alive and non-finite
+        flags) and one tuple of random numbers per step, built once per policy, gradient mode, cost
+        and layout. Its steps are one ``torch.compiler.nested_compile_region`` of
+        :meth:`_window_step`: dynamo traces it once and reuses it for every step of the chunk where
+        the region's inputs are tensors or constants and its outputs tensors only (hence the flat
+        leaves, and the ``None`` fields put back outside it), and inductor compiles it once."""
+        key = (id(policy), grad, cost, spec, draw_spec)
+        if (graph := self._chunks.get(key)) is not None:
+            return graph[0]
+        m = spec.num_leaves
+
+        def step(*leaves):
+            state, obs, ret, alive, bad = tree_unflatten(list(leaves[:m]), spec)
+            noise, obs_rand, wind_rand = tree_unflatten(list(leaves[m:]), draw_spec)
+            out = self._window_step(state, obs, ret, alive, bad, noise, obs_rand, wind_rand, policy, grad, cost,
+                                    fused=True)
+            return tuple(x for x in tree_flatten(out)[0] if x is not None)
+        region = torch.compiler.nested_compile_region(step)
+
+        def chunk(carry, draws):
+            for d in draws:
+                got = iter(region(*carry, *d))
+                carry = tuple(None if x is None else next(got) for x in carry)
+            return carry
+        graph = _compile(chunk, self._dynamic, _step_options(self.task.device, grad))
+        # the policy is kept with its graph, so that its id is not reused by another while the key lives
+        self._chunks[key] = (graph, policy)
+        return graph
 
     def _window_step(self, state: TaskState, obs: Tensor, ret: Tensor, alive: Tensor, bad: Tensor, noise, obs_rand,
                      wind_rand, policy, grad: str, cost, fused: bool = False):
