@@ -111,6 +111,33 @@ def test_bptt_window_as_one_compiled_loop_trains_as_single_steps():
     torch.testing.assert_close(results["block"][1], results["step"][1], rtol=1e-3, atol=1e-6)
 
 
+def test_bptt_window_in_compiled_chunks_trains_as_single_steps():
+    """algo.chunk=2, compiled: three iterations of the default BPTT (lagged surrogate, boundary cost)
+    with windows shorter than the episode (the second and third continue the first's episodes) give
+    the returns and gradients of single eager steps to float rounding, without compiling after the
+    warm-up (its two chunks compile the first chunk's variant and a later one's)."""
+    import torch
+
+    from quadtorch.algorithms.bptt import BPTT
+    from quadtorch.config import make_task
+    from quadtorch.training import build_policy
+
+    torch._dynamo.reset()
+    results = {}
+    for compile_, chunk in ((False, 1), (True, 2)):
+        cfg = load_config([f"compile={str(compile_).lower()}", f"algo.chunk={chunk}", "num_envs=6", "algo.window=20",
+                           "policy.hidden=[16,16]"])
+        task = make_task(cfg, grad=cfg.algo.grad)
+        torch.manual_seed(0)
+        algo = BPTT(cfg, task, build_policy(cfg, task))
+        algo.warmup()
+        with torch._dynamo.config.patch(error_on_recompile=compile_):
+            stats = [algo.train_iteration(i) for i in range(3)]
+        results[chunk] = (torch.tensor([s["train_return"] for s in stats]), torch.tensor([s["grad_norm"] for s in stats]))
+    torch.testing.assert_close(results[2][0], results[1][0], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(results[2][1], results[1][1], rtol=1e-3, atol=1e-6)
+
+
 def test_inductor_compiled_interval_blocks_give_the_eager_values_and_gradients(params64):
     """The compiled control interval with a per-environment split (blocks of one nested compile
     region, compiled by inductor, forward and backward) gives the eager values and full-model

@@ -899,18 +899,29 @@ def test_compiled_window_step_compiles_once_and_agrees_with_eager_steps(fused, m
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7)
 
 
-def test_compiled_window_in_chunks_agrees_with_eager_steps():
+@pytest.mark.parametrize("grad,fused", [("simple", False), ("lagged", True)])
+def test_compiled_window_in_chunks_agrees_with_eager_steps(grad, fused, monkeypatch):
     """``chunk`` steps per compiled call (BPTT's ``algo.chunk``): each chunk one graph whose steps are
-    one region compiled once, a shorter last chunk a graph of its own; the returns and policy
-    gradients of eager steps to rounding, the random numbers those of single steps (the generator
-    ends where theirs does), and a non-finite action named after the chunks as after single steps."""
-    from torch._dynamo.utils import counters
-    eager, policy, stepper, start, cost = _window_case(compile=False)
-    compiled, _, cstepper, cstart, _ = _window_case(compile=True)
-    _, want = stepper.window(start, 5, eager.generator, policy, "simple", cost, one_call=False)
+    one region traced once (dynamo reuses it for the chunk's later steps) and a shorter last chunk a
+    graph of its own; the returns and policy gradients of eager steps to rounding, the random numbers
+    those of single steps (the generator ends where theirs does), and a non-finite action named after
+    the chunks as after single steps; also with the policy's layers as the C++ op (``fused``)."""
+    from torch._dynamo.utils import compilation_time_metrics, counters
+    if not native.prepare():
+        pytest.skip("no C++ compiler builds the native kernels here (chunks need them)")
+    if fused:
+        monkeypatch.setattr(native, "MLP_MIN_ROWS", 1)
+    eager, policy, stepper, start, cost = _window_case(compile=False, grad=grad)
+    compiled, _, cstepper, cstart, _ = _window_case(compile=True, grad=grad)
+    _, want = stepper.window(start, 5, eager.generator, policy, grad, cost, one_call=False)
     before = counters["stats"]["unique_graphs"]
-    _, got = cstepper.window(cstart, 5, compiled.generator, policy, "simple", cost, one_call=False, chunk=2)
+    traced = len(compilation_time_metrics.get("invoke_subgraph_trace", []))
+    reused = len(compilation_time_metrics.get("invoke_subgraph_reuse_stamp_out", []))
+    _, got = cstepper.window(cstart, 5, compiled.generator, policy, grad, cost, one_call=False, chunk=2)
     assert counters["stats"]["unique_graphs"] - before == 2           # chunks of 2, 2 and 1 steps
+    # the step traced once per graph and reused for the chunk of 2's second step
+    assert len(compilation_time_metrics["invoke_subgraph_trace"]) - traced == 2
+    assert len(compilation_time_metrics["invoke_subgraph_reuse_stamp_out"]) - reused == 1
     assert torch.equal(compiled.generator.get_state(), eager.generator.get_state())
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
     for a, b in zip(_window_grads(policy, got), _window_grads(policy, want)):
@@ -918,7 +929,7 @@ def test_compiled_window_in_chunks_agrees_with_eager_steps():
     with torch.no_grad():
         policy.net[-1].bias[0] = float("nan")  # the same graphs: every action non-finite
     with pytest.raises(NonFiniteError, match=r"environments \[0, 1, 2, 3\]"):
-        cstepper.window(cstart, 4, compiled.generator, policy, "simple", cost, one_call=False, chunk=2)
+        cstepper.window(cstart, 4, compiled.generator, policy, grad, cost, one_call=False, chunk=2)
     assert counters["stats"]["unique_graphs"] - before == 2
 
 
@@ -944,8 +955,9 @@ def test_window_refuses_bad_arguments_and_names_a_non_finite_action():
             stepper.window(start, 3, env.generator, policy, "simple", one_call=False, chunk=chunk)
     with pytest.raises(ValueError, match="chunk: 2 steps per call needs one_call=False"):
         stepper.window(start, 3, env.generator, policy, "simple", chunk=2)
-    with native.using("off"), pytest.raises(ValueError, match="chunk: compiled chunks with grad=full need"):
-        Stepper(env.task, compile=True).window(start, 3, env.generator, policy, "full", one_call=False, chunk=2)
+    for grad in ("simple", "full"):       # the full model's torch code: refused before anything compiles
+        with native.using("off"), pytest.raises(ValueError, match="chunk: compiled chunks need the C\\+\\+ full model"):
+            Stepper(env.task, compile=True).window(start, 3, env.generator, policy, grad, one_call=False, chunk=2)
 
 
 def test_rollout_refuses_bad_arguments_and_names_a_non_finite_action():

@@ -184,13 +184,13 @@ def test_block_loop_with_full_gradients_through_the_torch_code_fails_at_start(tm
     assert str(e.value).startswith("algo.loop: block: a compiled one-call window with grad=full"), str(e.value)
 
 
-def test_chunks_with_full_gradients_through_the_torch_code_fail_at_start(tmp_path):
-    """algo.chunk above 1, compiled, with grad=full through the torch code (native=false, or off the
-    CPU) is refused before training, naming the key."""
+def test_chunks_with_the_full_models_torch_code_fail_at_start(tmp_path):
+    """algo.chunk above 1, compiled, where the full model runs as torch code (native=false, or off
+    the CPU) is refused before training, naming the key."""
     from quadtorch.dynamics import native
     with native.using(native.mode()), pytest.raises(ConfigError) as e:
-        Run(_cfg("compile=true", "native=false", "algo.chunk=10", "algo.grad_full_from=3"), tmp_path).train()
-    assert str(e.value).startswith("algo.chunk: 10: compiled chunks with grad=full"), str(e.value)
+        Run(_cfg("compile=true", "native=false", "algo.chunk=10"), tmp_path).train()
+    assert str(e.value).startswith("algo.chunk: 10: compiled chunks need the C++ full model"), str(e.value)
 
 
 def test_unknown_key_fails_in_train_py(tmp_path):

@@ -9,8 +9,8 @@ runs the loop decides the rest:
   ``torch.compile`` (or not): a trainer, the evaluator, the torchrl env or a benchmark builds one
   and so owns the compilation and its recompile limit; its :meth:`~Stepper.rollout` runs many
   steps without gradients as one call (one compiled loop), its :meth:`~Stepper.window` a BPTT
-  window with gradients (one compiled graph per step, the policy inside, or one compiled loop and
-  its backward loop);
+  window with gradients (one compiled graph per step, the policy inside, or per chunk of steps, or
+  one compiled loop and its backward loop);
 * :class:`TaskEnv` -- the episodes in flight and their seeded generator around a :class:`Stepper`
   (``env.reset()``, ``env.step(action)``), for code that wants a stateful batch: the torchrl
   adapter, interactive use, tests.
@@ -186,12 +186,14 @@ def one_call_refusal(task: HoverTask, grad: str) -> str | None:
 
 def chunk_refusal(task: HoverTask, grad: str) -> str | None:
     """Why compiled chunks of a BPTT window (:meth:`Stepper.window` with ``chunk`` above 1) cannot
-    run on ``task`` with gradient mode ``grad``, ``None`` where they can: with grad=full through the
-    full model's torch code (off the CPU, or ``native=false``) the chunk's region would hold the full
-    model's own regions, whose backward inductor misplans in torch 2.13 unless it compiles without
-    buffer reuse (``full.GRAD_COMPILE_OPTIONS``); that combination is not measured, so it is refused."""
-    if grad == "full" and not native.runs_on(task.device, task.dtype):
-        return "compiled chunks with grad=full need the C++ kernel's backward (the CPU, float32/64, native auto or true)"
+    run on ``task`` with gradient mode ``grad``, ``None`` where they can: where the full model runs as
+    torch code (off the CPU, ``native=false``, no kernel built) the chunk's region would hold the full
+    model's own regions (``full._steps_region``), regions within a region that were not measured and
+    whose backward torch 2.13 has misplanned before (``full.GRAD_COMPILE_OPTIONS``); so chunks need
+    the C++ kernel, whatever the gradient mode."""
+    if not native.runs_on(task.device, task.dtype):
+        return ("compiled chunks need the C++ full model (the CPU, float32/64, native auto or true, the kernel "
+                f"built), for grad={grad} too")
     return None
 
 
@@ -243,7 +245,8 @@ class Stepper:
         # the compiled functions, each built at its first call: the step core and a window's step
         # (the policy inside), one torch.compile per (function, inductor options) in _compiles, found
         # through _by_grad per (function, grad mode) (_compiled); the rollout loops per batch class
-        # (_loop_rows); the BPTT window loops per (grad, cost or not, batch class)
+        # (_loop_rows); the BPTT window loops per (grad, cost or not, batch class); the chunk graphs per
+        # (policy, grad, cost, layout)
         self._compiles: dict = {}
         self._by_grad: dict = {}
         self._blocks: dict = {}
@@ -425,8 +428,13 @@ class Stepper:
             draws = [task.draw_step(n, task.init, generator) for _ in range(min(chunk, steps - done))]
             leaves, draw_spec = tree_flatten(draws[0])
             # the draws are nested tuples: a plain walk after the first (a pytree flatten costs more)
-            flat = (tuple(leaves), *(tuple(_tuple_leaves(d, [])) for d in draws[1:]))
-            carry = self._chunk_graph(policy, grad, cost, spec, draw_spec)(tuple(carry), flat)
+            flat = [tuple(leaves)]
+            for d in draws[1:]:
+                flat.append(tuple(_tuple_leaves(d, [])))
+                if len(flat[-1]) != len(leaves):
+                    raise RuntimeError(f"{type(task).__name__}.draw_step: every step must draw the same nested tuples "
+                                       f"(or lists) of tensors (or None), got {len(flat[-1])} leaves after {len(leaves)}")
+            carry = self._chunk_graph(policy, grad, cost, spec, draw_spec)(tuple(carry), tuple(flat))
             done += len(draws)
         state, _, ret, _, bad = tree_unflatten(list(carry), spec)
         self._refuse_non_finite(bad)
@@ -435,11 +443,11 @@ class Stepper:
     def _chunk_graph(self, policy, grad: str, cost, spec, draw_spec) -> Callable:
         """The compiled function of :meth:`_window_chunks`: ``(carry, draws) -> carry`` over the
         window's flattened carry (the state, the observation, the return, the alive and non-finite
-        flags) and one tuple of random numbers per step, built once per policy, gradient mode, cost
-        and layout. Its steps are one ``torch.compiler.nested_compile_region`` of
-        :meth:`_window_step`: dynamo traces it once and reuses it for every step of the chunk where
-        the region's inputs are tensors or constants and its outputs tensors only (hence the flat
-        leaves, and the ``None`` fields put back outside it), and inductor compiles it once."""
+        flags: tensors) and one tuple of random numbers per step (tensors, ``None`` where a kind of
+        noise is off), built once per policy, gradient mode, cost and layout. Its steps are one
+        ``torch.compiler.nested_compile_region`` of :meth:`_window_step`, which dynamo traces once and
+        reuses for the chunk's other steps where the region's inputs are tensors or constants and its
+        outputs tensors only (hence flat leaves in and out), and inductor compiles once."""
         key = (id(policy), grad, cost, spec, draw_spec)
         if (graph := self._chunks.get(key)) is not None:
             return graph[0]
@@ -448,15 +456,17 @@ class Stepper:
         def step(*leaves):
             state, obs, ret, alive, bad = tree_unflatten(list(leaves[:m]), spec)
             noise, obs_rand, wind_rand = tree_unflatten(list(leaves[m:]), draw_spec)
-            out = self._window_step(state, obs, ret, alive, bad, noise, obs_rand, wind_rand, policy, grad, cost,
-                                    fused=True)
-            return tuple(x for x in tree_flatten(out)[0] if x is not None)
+            out, out_spec = tree_flatten(self._window_step(state, obs, ret, alive, bad, noise, obs_rand, wind_rand,
+                                                           policy, grad, cost, fused=True))
+            if out_spec != spec:       # checked while tracing: the compiled graph runs none of this
+                raise RuntimeError(f"{type(self.task).__name__}.step_core: a step must return the state's fields "
+                                   f"as it takes them, got {out_spec} for {spec}")
+            return tuple(out)
         region = torch.compiler.nested_compile_region(step)
 
         def chunk(carry, draws):
             for d in draws:
-                got = iter(region(*carry, *d))
-                carry = tuple(None if x is None else next(got) for x in carry)
+                carry = region(*carry, *d)
             return carry
         graph = _compile(chunk, self._dynamic, _step_options(self.task.device, grad))
         # the policy is kept with its graph, so that its id is not reused by another while the key lives
