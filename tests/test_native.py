@@ -409,6 +409,18 @@ def test_a_graph_traced_during_the_background_build_calls_the_op_which_waits_for
         assert res.stdout.strip().endswith("RETRACED"), res.stdout
 
 
+def test_may_run_on_does_not_wait_for_a_build_under_way(monkeypatch):
+    """``may_run_on`` (the check before BPTT compiles chunks) is ``runs_on`` but counts a background
+    build under way as built without waiting for it, so that the compile overlaps the build."""
+    cpu = torch.device("cpu")
+    assert native.may_run_on(cpu, torch.float32) == native.runs_on(cpu, torch.float32)
+    monkeypatch.setattr(native, "_building", lambda: True)
+    monkeypatch.setattr(native, "_library", lambda required=False: pytest.fail("waited for the build"))
+    assert native.may_run_on(cpu, torch.float32) and not native.may_run_on(cpu, torch.float16)
+    with native.using("off"):
+        assert not native.may_run_on(cpu, torch.float32)
+
+
 @pytest.mark.parametrize("grad", ["simple", "lagged", "full"])
 def test_the_flags_probe_gives_the_kernels_flags_with_the_torch_code(grad):
     """``later_step_flags`` runs the torch code while a background build is under way

@@ -190,8 +190,9 @@ def chunk_refusal(task: HoverTask, grad: str) -> str | None:
     torch code (off the CPU, ``native=false``, no kernel built) the chunk's region would hold the full
     model's own regions (``full._steps_region``), regions within a region that were not measured and
     whose backward torch 2.13 has misplanned before (``full.GRAD_COMPILE_OPTIONS``); so chunks need
-    the C++ kernel, whatever the gradient mode."""
-    if not native.runs_on(task.device, task.dtype):
+    the C++ kernel, whatever the gradient mode. A build under way counts as built (the check does not
+    wait for it, so the chunk's compile overlaps the build, as a step's does)."""
+    if not native.may_run_on(task.device, task.dtype):
         return ("compiled chunks need the C++ full model (the CPU, float32/64, native auto or true, the kernel "
                 f"built), for grad={grad} too")
     return None

@@ -207,6 +207,12 @@ def runs_on(device: torch.device, dtype: torch.dtype) -> bool:
     return _enabled(device, dtype) and _library(required=_mode == "on") is not None
 
 
+def may_run_on(device: torch.device, dtype: torch.dtype) -> bool:
+    """:func:`runs_on` without waiting for a background build under way: ``True`` while it builds (a
+    build that then fails leaves the torch code running, with ``native=auto``'s warning)."""
+    return _enabled(device, dtype) and (_building() or runs_on(device, dtype))
+
+
 def _building() -> bool:
     """A background build (``prepare(background=True)``) is under way."""
     return _builder is not None and _builder.is_alive()
