@@ -84,58 +84,38 @@ def test_compiled_stepper_equals_eager_and_bptt_compiles_its_step_once():
     torch.testing.assert_close(results[True][1], results[False][1], rtol=1e-3, atol=1e-5)
 
 
-def test_bptt_window_as_one_compiled_loop_trains_as_single_steps():
-    """algo.loop=block, compiled (one while_loop and its backward loop): three iterations of the
-    default BPTT (lagged surrogate, boundary cost, throws in the mix) with windows shorter than the
-    episode (the second and third continue the first's episodes) give the returns and gradients of
-    single eager steps to float rounding, without recompiling after the warm-up."""
+def _three_bptt_iterations(*overrides: str):
+    """Returns and gradient norms of three iterations of the default BPTT (lagged surrogate, boundary
+    cost, throws in the mix) on 6 environments with 20-step windows (the second and third continue
+    the first's episodes), after the warm-up; compiled, with no compile after the warm-up."""
     import torch
 
     from quadtorch.algorithms.bptt import BPTT
     from quadtorch.config import make_task
     from quadtorch.training import build_policy
 
-    torch._dynamo.reset()
-    results = {}
-    for compile_, loop in ((False, "step"), (True, "block")):
-        cfg = load_config([f"compile={str(compile_).lower()}", f"algo.loop={loop}", "num_envs=6", "algo.window=20",
-                           "policy.hidden=[16,16]"])
-        task = make_task(cfg, grad=cfg.algo.grad)
-        torch.manual_seed(0)
-        algo = BPTT(cfg, task, build_policy(cfg, task))
-        algo.warmup()
-        with torch._dynamo.config.patch(error_on_recompile=compile_):
-            stats = [algo.train_iteration(i) for i in range(3)]
-        results[loop] = (torch.tensor([s["train_return"] for s in stats]), torch.tensor([s["grad_norm"] for s in stats]))
-    torch.testing.assert_close(results["block"][0], results["step"][0], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(results["block"][1], results["step"][1], rtol=1e-3, atol=1e-6)
+    cfg = load_config([*overrides, "num_envs=6", "algo.window=20", "policy.hidden=[16,16]"])
+    task = make_task(cfg, grad=cfg.algo.grad)
+    torch.manual_seed(0)
+    algo = BPTT(cfg, task, build_policy(cfg, task))
+    algo.warmup()
+    with torch._dynamo.config.patch(error_on_recompile=bool(cfg.compile)):
+        stats = [algo.train_iteration(i) for i in range(3)]
+    return torch.tensor([s["train_return"] for s in stats]), torch.tensor([s["grad_norm"] for s in stats])
 
 
-def test_bptt_window_in_compiled_chunks_trains_as_single_steps():
-    """algo.chunk=2, compiled: three iterations of the default BPTT (lagged surrogate, boundary cost)
-    with windows shorter than the episode (the second and third continue the first's episodes) give
-    the returns and gradients of single eager steps to float rounding, without compiling after the
-    warm-up (its two chunks compile the first chunk's variant and a later one's)."""
+@pytest.mark.parametrize("variant", [["algo.loop=block"], ["algo.chunk=2"]])
+def test_compiled_bptt_windows_train_as_single_steps(variant):
+    """algo.loop=block (one while_loop and its backward loop) and algo.chunk=2 (chunks of two steps,
+    one region each; the warm-up's two chunks compile the first chunk's variant and a later one's),
+    compiled: the returns and gradients of single eager steps to float rounding."""
     import torch
 
-    from quadtorch.algorithms.bptt import BPTT
-    from quadtorch.config import make_task
-    from quadtorch.training import build_policy
-
     torch._dynamo.reset()
-    results = {}
-    for compile_, chunk in ((False, 1), (True, 2)):
-        cfg = load_config([f"compile={str(compile_).lower()}", f"algo.chunk={chunk}", "num_envs=6", "algo.window=20",
-                           "policy.hidden=[16,16]"])
-        task = make_task(cfg, grad=cfg.algo.grad)
-        torch.manual_seed(0)
-        algo = BPTT(cfg, task, build_policy(cfg, task))
-        algo.warmup()
-        with torch._dynamo.config.patch(error_on_recompile=compile_):
-            stats = [algo.train_iteration(i) for i in range(3)]
-        results[chunk] = (torch.tensor([s["train_return"] for s in stats]), torch.tensor([s["grad_norm"] for s in stats]))
-    torch.testing.assert_close(results[2][0], results[1][0], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(results[2][1], results[1][1], rtol=1e-3, atol=1e-6)
+    want_ret, want_norm = _three_bptt_iterations("compile=false")
+    got_ret, got_norm = _three_bptt_iterations("compile=true", *variant)
+    torch.testing.assert_close(got_ret, want_ret, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(got_norm, want_norm, rtol=1e-3, atol=1e-6)
 
 
 def test_inductor_compiled_interval_blocks_give_the_eager_values_and_gradients(params64):
