@@ -95,10 +95,8 @@ class BPTT:
             for grad in self.modes:
                 if (why := one_call_refusal(task, grad)) is not None:
                     raise ConfigError("algo.loop", f"block: {why}: use one call per step (algo.loop=step)")
-        if self.chunk > 1 and cfg.compile:
-            for grad in self.modes:
-                if (why := chunk_refusal(task, grad)) is not None:
-                    raise ConfigError("algo.chunk", f"{self.chunk}: {why}: use one call per step (algo.chunk=1)")
+        if self.chunk > 1 and cfg.compile and (why := chunk_refusal(task)) is not None:
+            raise ConfigError("algo.chunk", f"{self.chunk}: {why}: use one call per step (algo.chunk=1)")
         self.grad_clip = None if a.get("grad_clip") is None else float(a.grad_clip)
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ConfigError("algo.grad_clip", f"must be positive or null, got {self.grad_clip}")

@@ -280,11 +280,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     def cell_loop(mode: str) -> str:
         return args.loop if mode in BLOCK_MODES else args.bptt_loop if mode in DIFFERENTIABLE_MODES else "step"
 
+    def cell_chunk(mode: str) -> int:
+        return args.bptt_chunk if mode in DIFFERENTIABLE_MODES else 1
+
     for n in envs:
         for m in modes:
             try:
                 r = run_cell(n, m, device, dtype, args.steps, args.repeats, args.compile, hidden, args.dynamic,
-                             cell_loop(m), args.bptt_chunk if m in DIFFERENTIABLE_MODES else 1)
+                             cell_loop(m), cell_chunk(m))
             except (torch.OutOfMemoryError, MemoryError, RuntimeError) as e:  # noqa: PERF203
                 if "memory" not in str(e).lower() and not isinstance(e, (torch.OutOfMemoryError, MemoryError)):
                     raise
@@ -302,7 +305,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         with open(tmp, "w") as f:
             json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(), steps=args.steps,
                             loop=cell_loop(r["mode"]),
-                            chunk=args.bptt_chunk if r["mode"] in DIFFERENTIABLE_MODES else 1)
+                            chunk=cell_chunk(r["mode"]))
                        for r in rows], f, indent=2)
         os.replace(tmp, args.json)
     return rows

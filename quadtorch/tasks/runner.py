@@ -184,17 +184,17 @@ def one_call_refusal(task: HoverTask, grad: str) -> str | None:
     return None
 
 
-def chunk_refusal(task: HoverTask, grad: str) -> str | None:
+def chunk_refusal(task: HoverTask) -> str | None:
     """Why compiled chunks of a BPTT window (:meth:`Stepper.window` with ``chunk`` above 1) cannot
-    run on ``task`` with gradient mode ``grad``, ``None`` where they can: where the full model runs as
+    run on ``task``, in any gradient mode, ``None`` where they can: where the full model runs as
     torch code (off the CPU, ``native=false``, no kernel built) the chunk's region would hold the full
     model's own regions (``full._steps_region``), regions within a region that were not measured and
     whose backward torch 2.13 has misplanned before (``full.GRAD_COMPILE_OPTIONS``); so chunks need
-    the C++ kernel, whatever the gradient mode. A build under way counts as built (the check does not
+    the C++ kernel. A build under way counts as built (the check does not
     wait for it, so the chunk's compile overlaps the build, as a step's does)."""
     if not native.may_run_on(task.device, task.dtype):
         return ("compiled chunks need the C++ full model (the CPU, float32/64, native auto or true, the kernel "
-                f"built), for grad={grad} too")
+                "built), in every gradient mode")
     return None
 
 
@@ -324,21 +324,25 @@ class Stepper:
         self._refuse_non_finite(bad)
         return state, obs, record
 
-    def _draws(self, n: int, steps: int, generator: torch.Generator):
-        """``steps`` steps' random numbers, drawn in the order single steps draw them, stacked ``[T, ...]``."""
+    def _step_draws(self, n: int, steps: int, generator: torch.Generator) -> tuple[list[tuple], Any]:
+        """``steps`` steps' random numbers, drawn in the order single steps draw them: each step's leaves
+        (tensors, or ``None``) and the spec of the nested tuples :meth:`HoverTask.draw_step` returns."""
         task = self.task
         leaves, spec = tree_flatten(task.draw_step(n, task.init, generator))
-        columns = [[x] for x in leaves]
+        rows = [tuple(leaves)]
         for _ in range(steps - 1):
             # the draws are nested tuples: a plain walk, since a pytree flatten per step cost more
             # than the step's own draws at small batches
-            got = _tuple_leaves(task.draw_step(n, task.init, generator), [])
-            if len(got) != len(columns):
+            rows.append(tuple(_tuple_leaves(task.draw_step(n, task.init, generator), [])))
+            if len(rows[-1]) != len(leaves):
                 raise RuntimeError(f"{type(task).__name__}.draw_step: every step must draw the same nested tuples "
-                                   f"(or lists) of tensors (or None), got {len(got)} leaves after {len(columns)}")
-            for column, x in zip(columns, got):
-                column.append(x)
-        return tree_unflatten([None if c[0] is None else torch.stack(c) for c in columns], spec)
+                                   f"(or lists) of tensors (or None), got {len(rows[-1])} leaves after {len(leaves)}")
+        return rows, spec
+
+    def _draws(self, n: int, steps: int, generator: torch.Generator):
+        """``steps`` steps' random numbers, drawn in the order single steps draw them, stacked ``[T, ...]``."""
+        rows, spec = self._step_draws(n, steps, generator)
+        return tree_unflatten([None if c[0] is None else torch.stack(c) for c in zip(*rows)], spec)
 
     def window(self, state: TaskState, steps: int, generator: torch.Generator, policy: Callable[[Tensor], Tensor],
                grad: str, cost: Callable[[Tensor], Tensor] | None = None, one_call: bool = True, chunk: int = 1
@@ -374,7 +378,7 @@ class Stepper:
         if chunk > 1 and one_call:
             raise ValueError(f"chunk: {chunk} steps per call needs one_call=False (one_call runs the whole window)")
         if self.compiled and chunk > 1:
-            if (why := chunk_refusal(task, grad)) is not None:
+            if (why := chunk_refusal(task)) is not None:
                 raise ValueError(f"chunk: {why}: use one call per step (chunk=1)")
             return self._window_chunks(state, steps, generator, policy, grad, cost, chunk)
         if not (self.compiled and one_call):
@@ -426,17 +430,9 @@ class Stepper:
         carry, spec = tree_flatten((state, obs, ret, alive, bad))
         done = 0
         while done < steps:
-            draws = [task.draw_step(n, task.init, generator) for _ in range(min(chunk, steps - done))]
-            leaves, draw_spec = tree_flatten(draws[0])
-            # the draws are nested tuples: a plain walk after the first (a pytree flatten costs more)
-            flat = [tuple(leaves)]
-            for d in draws[1:]:
-                flat.append(tuple(_tuple_leaves(d, [])))
-                if len(flat[-1]) != len(leaves):
-                    raise RuntimeError(f"{type(task).__name__}.draw_step: every step must draw the same nested tuples "
-                                       f"(or lists) of tensors (or None), got {len(flat[-1])} leaves after {len(leaves)}")
-            carry = self._chunk_graph(policy, grad, cost, spec, draw_spec)(tuple(carry), tuple(flat))
-            done += len(draws)
+            rows, draw_spec = self._step_draws(n, min(chunk, steps - done), generator)
+            carry = self._chunk_graph(policy, grad, cost, spec, draw_spec)(tuple(carry), tuple(rows))
+            done += len(rows)
         state, _, ret, _, bad = tree_unflatten(list(carry), spec)
         self._refuse_non_finite(bad)
         return state, ret
