@@ -260,3 +260,12 @@ def test_compare_options_times_the_per_step_window_of_a_gradient_mode(capsys):
     own, given = (_variant("step-window", 2, options, [16], 3, "lagged") for options in ("default", {"cpp.simdlen": 1}))
     own(), given()
     assert [key[0] for key in own.stepper._compiles] == ["_window_step"] and given.stepper._compiles == {}
+
+
+def test_jax_reference_script_refuses_an_unknown_mode_before_it_imports_jax():
+    """scripts/jax_reference_speed.py runs the authors' code from a user's checkout; its arguments are
+    checked first, so that a typo costs no JAX import (CI has no JAX)."""
+    out = subprocess.run([sys.executable, str(ROOT / "scripts" / "jax_reference_speed.py"), "--flightning",
+                          str(ROOT), "--modes", "sim,lagged"], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert "--modes: unknown mode 'lagged'" in out.stderr
