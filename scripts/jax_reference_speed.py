@@ -14,6 +14,7 @@ environment of the JAX versions of its time (newer JAX refuses its surrogate rul
     .jaxref/bin/python scripts/jax_reference_speed.py --flightning /tmp/rpg_flightning \
         --envs 1,10,100,1000 --repeats 5 --json jax.json
     .jaxref/bin/python scripts/jax_reference_speed.py --flightning /tmp/rpg_flightning --train
+    python -m quadtorch.bench.sim_speed --envs 1,10,100,1000 --reference jax.json   # quadtorch beside it
 
 Modes, as ``sim_speed`` names them:
 

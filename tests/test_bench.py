@@ -269,3 +269,31 @@ def test_jax_reference_script_refuses_an_unknown_mode_before_it_imports_jax():
                           str(ROOT), "--modes", "sim,lagged"], capture_output=True, text=True)
     assert out.returncode == 2
     assert "--modes: unknown mode 'lagged'" in out.stderr
+
+
+def test_sim_speed_prints_each_cell_as_a_ratio_to_a_reference_run(tmp_path, capsys):
+    """--reference: the JSON of scripts/jax_reference_speed.py; cells it lacks show a dash."""
+    from quadtorch.bench.sim_speed import main
+
+    ref = tmp_path / "jax.json"
+    ref.write_text(json.dumps({"2/rollout": {"steps_per_s": 10.0}, "2/sim": {"steps_per_s": 20.0},
+                               "machine": {"jax": "0.4.38"}}))
+    rows = main(["--envs", "1,2", "--steps", "4", "--repeats", "1", "--no-compile", "--hidden", "16",
+                 "--modes", "sim,rollout,simple", "--reference", str(ref)])
+    by = {(r["envs"], r["mode"]): r["steps_per_s"] for r in rows}
+    out = capsys.readouterr().out
+    table = out[out.index("Ratio to the reference"):].splitlines()
+    assert table[2] == "| envs | sim | rollout |"           # simple: not in the reference
+    assert table[4] == "| 1 | — | — |"
+    assert table[5] == f"| 2 | {by[(2, 'sim')] / 20.0:.2f} | {by[(2, 'rollout')] / 10.0:.2f} |"
+
+
+@pytest.mark.parametrize("text", ["[]", "{\"1/sim\": 3}", "not json"])
+def test_sim_speed_refuses_a_reference_without_cells_naming_the_option(tmp_path, capsys, text):
+    from quadtorch.bench.sim_speed import main
+
+    ref = tmp_path / "ref.json"
+    ref.write_text(text)
+    with pytest.raises(SystemExit):
+        main(["--envs", "1", "--modes", "sim", "--no-compile", "--reference", str(ref)])
+    assert "--reference" in capsys.readouterr().err

@@ -24,6 +24,9 @@ compiled call per step, the policy inside, as BPTT trains) or ``block`` (the win
 one compiled loop forward and backward); ``--bptt-chunk K`` with ``step`` runs K steps per compiled
 call, BPTT's ``algo.chunk``.
 
+``--reference jax.json`` adds a table of each cell as a ratio to the same cell of the authors' JAX
+code, timed on the same machine by ``scripts/jax_reference_speed.py`` (which writes that JSON).
+
 Every cell runs the state task (27 observations, delay 0.03 s, domain randomisation on) with
 the default config, after warm-up runs that trigger ``torch.compile``; the median of
 ``--repeats`` timed rollouts is reported. Peak memory is, on CUDA, ``max_memory_allocated``
@@ -236,6 +239,44 @@ def ratio_table(rows: list[dict], envs: list[int], modes: list[str]) -> str | No
     return "\n".join(lines)
 
 
+def load_reference(path: str) -> dict[tuple[int, str], float]:
+    """Steps per second per ``(envs, mode)`` of another code's run on this machine: the JSON that
+    ``scripts/jax_reference_speed.py`` writes (``{"<envs>/<mode>": {"steps_per_s": ...}, ...}``)."""
+    with open(path) as f:
+        try:
+            data = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--reference {path!r}: not JSON ({e})") from None
+    cells = {}
+    for key, value in data.items() if isinstance(data, dict) else ():
+        envs, _, mode = key.partition("/")
+        if envs.isdigit() and isinstance(value, dict) and isinstance(value.get("steps_per_s"), (int, float)):
+            cells[(int(envs), mode)] = float(value["steps_per_s"])
+    if not cells:
+        raise ValueError(f"--reference {path!r}: no cells; expected the JSON of scripts/jax_reference_speed.py, "
+                         '{"<envs>/<mode>": {"steps_per_s": ...}, ...}')
+    return cells
+
+
+def reference_table(rows: list[dict], envs: list[int], modes: list[str], reference: dict[tuple[int, str], float],
+                    name: str) -> str | None:
+    """Each cell's steps per second over the reference's at the same size and mode, ``None`` when
+    the reference has none of the modes run."""
+    by = {(r["envs"], r["mode"]): r.get("steps_per_s") for r in rows}
+    cols = [m for m in modes if any(k[1] == m for k in reference)]
+    if not cols:
+        return None
+    lines = [f"Ratio to the reference ({name}; above 1: faster than it):", "",
+             "| envs | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for n in envs:
+        cells = []
+        for m in cols:
+            a, b = by.get((n, m)), reference.get((n, m))
+            cells.append("—" if not a or not b else f"{a / b:.2f}")
+        lines.append(f"| {n:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--envs", default="1,10,100,1000,10000", help="comma-separated environment counts")
@@ -260,7 +301,16 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help="with --bptt-loop step: policy steps per compiled call (BPTT's algo.chunk; 1: one per step)")
     ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
                     help="the full model's gradient-free intervals in the C++ kernel (the config key native)")
+    ap.add_argument("--reference", default=None,
+                    help="a JSON of scripts/jax_reference_speed.py (the authors' JAX code, run on this machine): "
+                         "also print each cell as a ratio to it")
     args = ap.parse_args(argv)
+    reference = None
+    if args.reference:
+        try:
+            reference = load_reference(args.reference)
+        except (OSError, ValueError) as e:
+            ap.error(str(e) if isinstance(e, ValueError) else f"--reference: {e}")
     if args.threads:
         torch.set_num_threads(args.threads)
     native.use(native.from_config(args.native))
@@ -300,6 +350,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                       f"  (warm-up {r['warmup_s']:.1f} s)", file=sys.stderr, flush=True)
             gc.collect()
     print(markdown_table(rows, envs, modes, machine))
+    table = None if reference is None else reference_table(rows, envs, modes, reference, args.reference)
+    if table is not None:
+        print("\n" + table)
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
