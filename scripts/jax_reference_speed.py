@@ -5,7 +5,8 @@ automatic resets) with their 27-512-512-4 MLP in the loop, in the four modes of 
 
 The authors' code (https://github.com/uzh-rpg/rpg_flightning, GPL-3.0) is not part of quadtorch and
 nothing of it is copied here: this script imports it from a checkout the user makes, in a separate
-environment of the JAX versions of its time (newer JAX refuses its surrogate rule, see below)::
+environment of its own. Measured with JAX 0.4.38 and the flax and distrax of its time; JAX 0.10
+refuses the surrogate rule as 0.4.38 does (the key repair below), and was not tried with the repair::
 
     python -m venv .jaxref
     .jaxref/bin/pip install "jax[cpu]==0.4.38" flax==0.10.2 distrax==0.1.5 "chex<0.1.90" "optax<0.2.5" \
@@ -112,9 +113,9 @@ def make_cell(n: int, mode: str, steps: int):
     env = _env()
     net = _policy(env)
     venv = VecEnv(LogWrapper(env))                 # as their BPTT wraps the task
-    key = jax.random.key(0)
-    params = net.initialize(key)
-    state, obs = venv.reset(jax.random.split(key, n), None)
+    key_params, key_reset, key = jax.random.split(jax.random.key(0), 3)
+    params = net.initialize(key_params)
+    state, obs = venv.reset(jax.random.split(key_reset, n), None)
     hover = jnp.broadcast_to(env.hovering_action, (n, 4))
 
     def run(params, carry):
@@ -132,7 +133,8 @@ def make_cell(n: int, mode: str, steps: int):
         call = lambda c: fwd(params, c)  # noqa: E731
     else:
         grad = jax.jit(jax.value_and_grad(run, has_aux=True))
-        call = lambda c: grad(params, c)[0][1]  # noqa: E731
+        # the gradients are outputs of the compiled function: computed, and waited for with the carry
+        call = lambda c: jax.block_until_ready(grad(params, c))[0][1]  # noqa: E731
     return call, (state, obs, key)
 
 
@@ -143,7 +145,10 @@ def speed_table(envs: list[int], modes: list[str], repeats: int, steps: int) -> 
         for mode in modes:
             call, carry = make_cell(n, mode, steps)
             t0 = time.perf_counter()
-            carry = jax.block_until_ready(call(carry))
+            # two untimed calls: the carry that a call returns has other (strong) dtypes than the one
+            # reset makes, so the second call compiles again
+            for _ in range(2):
+                carry = jax.block_until_ready(call(carry))
             warm = time.perf_counter() - t0
             times = []
             for _ in range(repeats):
@@ -196,10 +201,18 @@ def main(argv: list[str] | None = None) -> dict:
     unknown = sorted(set(args.modes.split(",")) - {"sim", "rollout", "simple", "full"})
     if unknown:
         p.error(f"--modes: unknown mode {unknown[0]!r}; choose from sim, rollout, simple, full")
+    try:
+        envs = [int(x) for x in args.envs.split(",")]
+    except ValueError:
+        p.error(f"--envs: comma-separated whole numbers, got {args.envs!r}")
+    for name, value in (("--envs", min(envs)), ("--repeats", args.repeats), ("--steps", args.steps),
+                        ("--iterations", args.iterations), ("--num-envs", args.num_envs)):
+        if value < 1:
+            p.error(f"{name}: at least 1, got {value}")
     if args.train:
         out = train(args.iterations, args.num_envs)
     else:
-        out = speed_table([int(x) for x in args.envs.split(",")], args.modes.split(","), args.repeats, args.steps)
+        out = speed_table(envs, args.modes.split(","), args.repeats, args.steps)
     import jax
     out["machine"] = {"jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}
     if args.json:

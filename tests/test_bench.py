@@ -288,12 +288,13 @@ def test_sim_speed_prints_each_cell_as_a_ratio_to_a_reference_run(tmp_path, caps
     assert table[5] == f"| 2 | {by[(2, 'sim')] / 20.0:.2f} | {by[(2, 'rollout')] / 10.0:.2f} |"
 
 
-@pytest.mark.parametrize("text", ["[]", "{\"1/sim\": 3}", "not json"])
+@pytest.mark.parametrize("text", ["[]", "{\"1/sim\": 3}", "not json", "{\"1/sim\": {\"steps_per_s\": true}}",
+                                  "{\"1/sim\": {\"steps_per_s\": -1}}", b"\xff\xfe"])
 def test_sim_speed_refuses_a_reference_without_cells_naming_the_option(tmp_path, capsys, text):
     from quadtorch.bench.sim_speed import main
 
     ref = tmp_path / "ref.json"
-    ref.write_text(text)
+    ref.write_bytes(text if isinstance(text, bytes) else text.encode())
     with pytest.raises(SystemExit):
         main(["--envs", "1", "--modes", "sim", "--no-compile", "--reference", str(ref)])
     assert "--reference" in capsys.readouterr().err

@@ -40,6 +40,7 @@ import argparse
 import ctypes
 import gc
 import json
+import math
 import os
 import platform
 import statistics
@@ -242,19 +243,21 @@ def ratio_table(rows: list[dict], envs: list[int], modes: list[str]) -> str | No
 def load_reference(path: str) -> dict[tuple[int, str], float]:
     """Steps per second per ``(envs, mode)`` of another code's run on this machine: the JSON that
     ``scripts/jax_reference_speed.py`` writes (``{"<envs>/<mode>": {"steps_per_s": ...}, ...}``)."""
-    with open(path) as f:
-        try:
+    try:
+        with open(path, encoding="utf-8") as f:
             data = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"--reference {path!r}: not JSON ({e})") from None
+    except ValueError as e:                      # not JSON, not UTF-8
+        raise ValueError(f"--reference {path!r}: not a JSON file ({e})") from None
     cells = {}
     for key, value in data.items() if isinstance(data, dict) else ():
         envs, _, mode = key.partition("/")
-        if envs.isdigit() and isinstance(value, dict) and isinstance(value.get("steps_per_s"), (int, float)):
-            cells[(int(envs), mode)] = float(value["steps_per_s"])
+        sps = value.get("steps_per_s") if isinstance(value, dict) else None
+        if envs.isdigit() and isinstance(sps, (int, float)) and not isinstance(sps, bool) and math.isfinite(sps) \
+                and sps > 0:
+            cells[(int(envs), mode)] = float(sps)
     if not cells:
-        raise ValueError(f"--reference {path!r}: no cells; expected the JSON of scripts/jax_reference_speed.py, "
-                         '{"<envs>/<mode>": {"steps_per_s": ...}, ...}')
+        raise ValueError(f"--reference {path!r}: no cells; expected the JSON of one run of "
+                         'scripts/jax_reference_speed.py, {"<envs>/<mode>": {"steps_per_s": <positive>}, ...}')
     return cells
 
 
@@ -302,15 +305,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
                     help="the full model's gradient-free intervals in the C++ kernel (the config key native)")
     ap.add_argument("--reference", default=None,
-                    help="a JSON of scripts/jax_reference_speed.py (the authors' JAX code, run on this machine): "
-                         "also print each cell as a ratio to it")
+                    help="the JSON of one run of scripts/jax_reference_speed.py (the authors' JAX code on this "
+                         "machine): also print each cell as a ratio to it")
     args = ap.parse_args(argv)
     reference = None
     if args.reference:
         try:
             reference = load_reference(args.reference)
         except (OSError, ValueError) as e:
-            ap.error(str(e) if isinstance(e, ValueError) else f"--reference: {e}")
+            ap.error(str(e) if isinstance(e, ValueError) else f"--reference: {e}")    # ValueErrors name it
     if args.threads:
         torch.set_num_threads(args.threads)
     native.use(native.from_config(args.native))
