@@ -222,6 +222,18 @@ def markdown_table(rows: list[dict], envs: list[int], modes: list[str], machine:
     return "\n".join(lines) + ("" if ratios is None else "\n\n" + ratios)
 
 
+def _ratios(title: str, envs: list[int], cols: list[str], top: dict, bottom) -> str:
+    """A table of ``top[(envs, mode)] / bottom(envs, mode)`` per size and mode, a dash where either is missing."""
+    lines = [title, "", "| envs | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for n in envs:
+        cells = []
+        for m in cols:
+            a, b = top.get((n, m)), bottom(n, m)
+            cells.append("—" if not a or not b else f"{a / b:.2f}")
+        lines.append(f"| {n:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def ratio_table(rows: list[dict], envs: list[int], modes: list[str]) -> str | None:
     """Each cell's steps per second over the policy mode's at the same size (``RATIO_TO``), or
     ``None`` when no policy mode ran."""
@@ -229,15 +241,8 @@ def ratio_table(rows: list[dict], envs: list[int], modes: list[str]) -> str | No
     cols = [m for m in modes if m in RATIO_TO and RATIO_TO[m] in modes]
     if not cols:
         return None
-    lines = ["Ratio to the policy alone (sim, rollout: to `policy`; BPTT modes: to `policy_grad`):", "",
-             "| envs | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    for n in envs:
-        cells = []
-        for m in cols:
-            a, b = by.get((n, m)), by.get((n, RATIO_TO[m]))
-            cells.append("—" if not a or not b else f"{a / b:.2f}")
-        lines.append(f"| {n:,} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return _ratios("Ratio to the policy alone (sim, rollout: to `policy`; BPTT modes: to `policy_grad`):", envs, cols,
+                   by, lambda n, m: by.get((n, RATIO_TO[m])))
 
 
 def load_reference(path: str) -> dict[tuple[int, str], float]:
@@ -269,15 +274,8 @@ def reference_table(rows: list[dict], envs: list[int], modes: list[str], referen
     cols = [m for m in modes if any(k[1] == m for k in reference)]
     if not cols:
         return None
-    lines = [f"Ratio to the reference ({name}; above 1: faster than it):", "",
-             "| envs | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    for n in envs:
-        cells = []
-        for m in cols:
-            a, b = by.get((n, m)), reference.get((n, m))
-            cells.append("—" if not a or not b else f"{a / b:.2f}")
-        lines.append(f"| {n:,} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return _ratios(f"Ratio to the reference ({name}; above 1: faster than it):", envs, cols, by,
+                   lambda n, m: reference.get((n, m)))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
