@@ -96,6 +96,7 @@ def make_task(cfg: DictConfig, num_envs: int | None = None, grad: str | None = N
     from quadtorch.dynamics import native
 
     native.use(native.from_config(cfg.get("native", "auto")))     # process-wide, like torch.backends
+    native.use_products(cfg.get("products", "auto"))
     top = {k: cfg.get(k) for k in ("num_envs", "device", "dtype", "grad")}
     return _build_task(as_container(cfg.task), as_container(cfg.quadrotor), as_container(cfg.camera),
                        as_container(cfg.obs), top, num_envs, grad, kwargs)

@@ -3,7 +3,9 @@ to float rounding, the split state, randomised vehicles, wind, a broken vehicle 
 own, the custom op inside torch.compile, and the fallback when no compiler builds it; its
 hand-written backward against autograd through the torch code and against finite differences.
 The library's policy op (``mlp_relu``) against torch's layers, and where compiled steps use it."""
+import platform
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -459,21 +461,49 @@ def _layers(p):
     return [m.weight for m in linears], [m.bias for m in linears]
 
 
+@pytest.fixture
+def products():
+    """Set ``native.use_products`` in a test; the configured choice comes back after it."""
+    before = native.products()
+    yield native.use_products
+    native.use_products(before)
+
+
+@pytest.mark.parametrize("choice", ["blas", "onednn"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_the_mlp_op_gives_the_values_and_gradients_of_torchs_layers(dtype):
-    """``quadtorch::mlp_relu``: the output of nn.Linear and nn.ReLU bit for bit; its backward the
-    gradients autograd gives through them, to rounding, for the input, every weight and every bias."""
+def test_the_mlp_op_gives_the_values_and_gradients_of_torchs_layers(dtype, choice, products):
+    """``quadtorch::mlp_relu``: with BLAS products the output of nn.Linear and nn.ReLU bit for bit,
+    with oneDNN's (float32; float64 keeps BLAS) to rounding; its backward the gradients autograd gives
+    through them, to rounding, for the input, every weight and every bias."""
+    products(choice)
+    assert native.onednn_products() == (choice == "onednn")
     p = _policy(dtype)
     weights, biases = _layers(p)
     x = torch.randn(9, 6, dtype=dtype, requires_grad=True)
     got, want = native.mlp_relu(x, weights, biases), p.net(x)
-    assert torch.equal(got, want)
+    if choice == "blas" or dtype == torch.float64:
+        assert torch.equal(got, want)
+    else:
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
     w = torch.randn_like(want)
     g_got = torch.autograd.grad((got * w).sum(), [x, *weights, *biases])
     g_want = torch.autograd.grad((want * w).sum(), [x, *weights, *biases])
     tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-6)
     for name, a, b in zip(["x"] + [f"weight {k}" for k in range(3)] + [f"bias {k}" for k in range(3)], g_got, g_want):
         torch.testing.assert_close(a, b, **tol, msg=lambda m: f"{name}: {m}")
+
+
+def test_the_products_choice_is_checked_by_name_and_auto_follows_the_cpu(products):
+    """``products`` (the configuration's key): one of auto, onednn, blas, refused otherwise naming
+    it; ``auto`` is oneDNN exactly on x86 CPUs of another vendor than Intel."""
+    with pytest.raises(ConfigError, match="products"):
+        products("mkl")
+    products("auto")
+    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
+    vendor = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("vendor_id")), "")
+    x86 = platform.machine().lower() in ("x86_64", "amd64")
+    assert native.onednn_products() == (x86 and vendor not in ("", "GenuineIntel")
+                                        and torch.backends.mkldnn.is_available())
 
 
 def test_the_mlp_op_passes_gradcheck_and_refuses_unpaired_layers_by_name():
@@ -483,14 +513,14 @@ def test_the_mlp_op_passes_gradcheck_and_refuses_unpaired_layers_by_name():
     n = len(weights)
     assert torch.autograd.gradcheck(lambda x, *q: native.mlp_relu(x, list(q[:n]), list(q[n:])), (x, *weights, *biases))
     with pytest.raises(RuntimeError, match="weights and biases: one of each per layer"):
-        torch.ops.quadtorch.mlp_relu(x, weights, biases[:-1])
+        torch.ops.quadtorch.mlp_relu(x, weights, biases[:-1], False)
     with pytest.raises(RuntimeError, match="hidden: one activation per hidden layer"):
-        torch.ops.quadtorch.mlp_relu_backward(x[:, :4], x, weights, [])
+        torch.ops.quadtorch.mlp_relu_backward(x[:, :4], x, weights, [], False)
 
 
 @pytest.mark.filterwarnings("ignore:Your compiler for AOTAutograd")     # torch's recording backend
 def test_a_compiled_policy_with_gradients_runs_its_layers_as_one_op_each_way():
-    """``MLPPolicy.forward_fused`` traced with a gradient on the CPU, from ``MLP_MIN_ROWS`` rows on:
+    """``MLPPolicy.forward_fused`` traced with a gradient on the CPU, from ``mlp_min_rows()`` rows on:
     the ReLU layers are one call of the op in the forward graph and one of its backward in the
     backward graph (no elementwise ReLU code), with the eager values and gradients; with fewer rows,
     without a gradient, or with another activation they are traced as torch's modules, as
@@ -516,7 +546,7 @@ def test_a_compiled_policy_with_gradients_runs_its_layers_as_one_op_each_way():
         return ([t for t in nodes if "quadtorch.mlp_relu" in t and "backward" not in t],
                 [t for t in nodes if "mlp_relu_backward" in t], [t for t in nodes if "relu" in t or "threshold" in t])
 
-    n = native.MLP_MIN_ROWS
+    n = native.mlp_min_rows()
     for inputs in (False, True):
         fwd, bwd, relu = graphs(_policy(torch.float32, inputs), n)
         assert len(fwd) == 1 and len(bwd) == 1 and len(relu) == 2, (fwd, bwd, relu)  # the op's two calls only

@@ -105,6 +105,27 @@ def test_a_checkpoint_from_before_chunks_resumes_one_call_per_step_only():
     assert resume_changes(stored, load_config(["algo.chunk=10"])) == ["algo.chunk: 1 -> 10"]
 
 
+def test_a_change_of_products_is_refused_on_resume_as_this_machine_resolves_them(monkeypatch):
+    """`products` changes the policy's numbers by rounding: a resume that multiplies otherwise is
+    refused. `auto` counts as what it chooses on this machine; a run stored before the key
+    multiplied with BLAS."""
+    from omegaconf import OmegaConf
+
+    from quadtorch.dynamics import native
+    from quadtorch.training import resume_changes
+
+    for onednn in (True, False):
+        monkeypatch.setattr(native, "_onednn_by_default", lambda: onednn)
+        auto_is = "onednn" if onednn else "blas"
+        stored = OmegaConf.to_container(load_config([]), resolve=True)
+        assert resume_changes(stored, load_config([f"products={auto_is}"])) == []
+        other = "blas" if onednn else "onednn"
+        assert resume_changes(stored, load_config([f"products={other}"])) == [f"products: {auto_is!r} -> {other!r}"]
+        del stored["products"]
+        assert resume_changes(stored, load_config(["products=blas"])) == []
+        assert bool(resume_changes(stored, load_config([]))) == onednn
+
+
 def test_init_policy_starts_from_a_runs_weights_and_this_runs_task(tmp_path, short_run):
     """Fine-tuning: the network's weights come from the checkpoint, the buffers (the hover command
     of this vehicle) from this run's task, and nothing else (optimizer, counters) carries over."""

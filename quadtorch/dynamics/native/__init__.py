@@ -311,23 +311,24 @@ def _(p, R, v, omega, motor, acc, before, after, split, vehicle, constants, n_su
     return p.new_empty((p.shape[0], GRAD_WIDTH))
 
 
-_LIBRARY.define("mlp_relu(Tensor x, Tensor[] weights, Tensor[] biases) -> Tensor[]")
+_LIBRARY.define("mlp_relu(Tensor x, Tensor[] weights, Tensor[] biases, bool onednn) -> Tensor[]")
 # The policy's MLP with ReLU hidden layers (full_model.cpp's last part): the output ``[N, D_out]``, then
-# the hidden layers' activations. Its backward is ``mlp_relu_backward`` (:class:`_MLPReLU`).
+# the hidden layers' activations; the products oneDNN's with ``onednn`` (float32), else BLAS. Its
+# backward is ``mlp_relu_backward`` (:class:`_MLPReLU`).
 
 
 @torch.library.register_fake("quadtorch::mlp_relu")
-def _(x, weights, biases):
+def _(x, weights, biases, onednn):
     return [x.new_empty((x.shape[0], weights[-1].shape[0])), *(x.new_empty((x.shape[0], w.shape[0]))
                                                                for w in weights[:-1])]
 
 
-_LIBRARY.define("mlp_relu_backward(Tensor grad, Tensor x, Tensor[] weights, Tensor[] hidden) -> Tensor[]")
+_LIBRARY.define("mlp_relu_backward(Tensor grad, Tensor x, Tensor[] weights, Tensor[] hidden, bool onednn) -> Tensor[]")
 # The gradients of ``mlp_relu``'s x, weights and biases, in that order, from its output's gradient.
 
 
 @torch.library.register_fake("quadtorch::mlp_relu_backward")
-def _(grad, x, weights, hidden):
+def _(grad, x, weights, hidden, onednn):
     return [torch.empty_like(x), *(torch.empty_like(w) for w in weights), *(w.new_empty(w.shape[0]) for w in weights)]
 
 
@@ -337,38 +338,90 @@ class _MLPReLU(torch.autograd.Function):
     would be a Python kernel on every call, grad mode on or off)."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, *params: Tensor) -> Tensor:
+    def forward(ctx, x: Tensor, onednn: bool, *params: Tensor) -> Tensor:
         n = len(params) // 2
-        out = torch.ops.quadtorch.mlp_relu(x, list(params[:n]), list(params[n:]))
+        out = torch.ops.quadtorch.mlp_relu(x, list(params[:n]), list(params[n:]), onednn)
         ctx.save_for_backward(x, *params[:n], *out[1:])     # x, n weights, n - 1 activations
+        ctx.onednn = onednn
         return out[0]
 
     @staticmethod
     def backward(ctx, grad: Tensor):
         x, *rest = ctx.saved_tensors
         n = (len(rest) + 1) // 2
-        return tuple(torch.ops.quadtorch.mlp_relu_backward(grad, x, rest[:n], rest[n:]))
+        grads = torch.ops.quadtorch.mlp_relu_backward(grad, x, rest[:n], rest[n:], ctx.onednn)
+        return grads[0], None, *grads[1:]
 
 
 # the batch from which a compiled step runs the policy as mlp_relu: below it the op's fixed cost per
-# call exceeds what it saves (docs/benchmarks.md, "Levers measured in session 28")
+# call exceeds what it saves (docs/benchmarks.md, "Levers measured in session 28"); with oneDNN's
+# products, which gain most over MKL's at a few rows, from fewer (session 34)
 MLP_MIN_ROWS = 32
+MLP_MIN_ROWS_ONEDNN = 8
+
+
+def mlp_min_rows() -> int:
+    """The batch from which :func:`fused_mlp` runs the op, for the products in use."""
+    return MLP_MIN_ROWS_ONEDNN if _onednn else MLP_MIN_ROWS
 
 
 def fused_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
     """Whether a ReLU MLP of ``params`` on ``x`` ``[N, D]`` runs as ``quadtorch::mlp_relu``: inside a
     graph that ``torch.compile`` traces (not an export) with a gradient to its parameters, on the CPU,
-    in float32/64, with at least :data:`MLP_MIN_ROWS` rows, the library built or being built. Eager
+    in float32/64, with at least :data:`MLP_MIN_ROWS` rows (:data:`MLP_MIN_ROWS_ONEDNN` with oneDNN's
+    products), the library built or being built. Eager
     calls keep torch's modules: the op gains only against inductor's scalar per-step code."""
     return (torch.compiler.is_compiling() and not torch.compiler.is_exporting() and x.dim() == 2
-            and x.shape[0] >= MLP_MIN_ROWS and all(p.dtype == x.dtype for p in params)
+            and x.shape[0] >= mlp_min_rows() and all(p.dtype == x.dtype for p in params)
             and _usable((x, *params), graph=True))
 
 
 def mlp_relu(x: Tensor, weights: list[Tensor], biases: list[Tensor]) -> Tensor:
     """``x`` through the layers ``(weights[k], biases[k])``, ReLU between them (nn.Linear's values),
-    as the op ``quadtorch::mlp_relu`` with its backward."""
-    return _MLPReLU.apply(x, *weights, *biases)
+    as the op ``quadtorch::mlp_relu`` with its backward, the products those of :func:`onednn_products`."""
+    return _MLPReLU.apply(x, onednn_products(), *weights, *biases)
+
+
+PRODUCTS = ("auto", "onednn", "blas")
+_products = "auto"
+
+
+def use_products(mode: str) -> None:
+    """Choose the matrix products of ``quadtorch::mlp_relu`` (the configuration's ``products`` key):
+    ``blas`` (torch's BLAS, as nn.Linear), ``onednn`` (oneDNN's) or ``auto``: oneDNN on x86 CPUs that
+    are not Intel's, where the MKL of torch's wheels runs a slower code path than the CPU supports
+    (on an AMD Zen 5 the policy's products ran 1.5-2.4x faster: docs/benchmarks.md, session 34), BLAS
+    elsewhere. A process-wide choice, as :func:`use`; graphs traced before a change are traced again."""
+    global _products, _onednn
+    if mode not in PRODUCTS:
+        raise ConfigError("products", f"must be one of {PRODUCTS}, got {mode!r}")
+    _products = mode
+    _onednn = _onednn_by_default() if mode == "auto" else mode == "onednn"
+
+
+def products() -> str:
+    return _products
+
+
+def onednn_products() -> bool:
+    """Whether ``quadtorch::mlp_relu`` multiplies with oneDNN (:func:`use_products`); a plain flag that
+    a trace reads and dynamo guards."""
+    return _onednn
+
+
+def _onednn_by_default() -> bool:
+    if platform.machine().lower() not in ("x86_64", "amd64") or not torch.backends.mkldnn.is_available():
+        return False
+    vendor = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                vendor = line.split(":", 1)[1].strip()
+                break
+    return vendor not in ("", "GenuineIntel")
+
+
+_onednn = _onednn_by_default()
 
 
 class BuildFailed(RuntimeError):

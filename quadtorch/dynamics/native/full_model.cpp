@@ -584,12 +584,36 @@ at::Tensor full_interval_vjp(const at::Tensor &p, const at::Tensor &R, const at:
 // The policy's MLP (quadtorch/policies/mlp.py) with ReLU hidden layers, for the compiled BPTT step:
 // there inductor writes scalar code (cpp.simdlen=1, quadtorch/tasks/runner.py), which suits the
 // state's 3- and 4-element rows but runs the hidden layers' ReLU, its backward and the bias
-// gradients element by element. Here they are torch's own vectorised kernels, the products the
-// same BLAS calls as nn.Linear's, in one op call each way (docs/benchmarks.md, session 28).
+// gradients element by element. Here they are torch's own vectorised kernels, in one op call each
+// way (docs/benchmarks.md, session 28). The products are the BLAS calls of nn.Linear (MKL in torch's
+// CPU wheels) or, with ``onednn``, oneDNN's, which torch links as well: on CPUs where MKL runs a
+// slower code path than the CPU allows, oneDNN's own code for the CPU's vector width is faster
+// (docs/benchmarks.md, session 34). Both give the product to float rounding.
 
-// ``x`` [N, D], ``weights[k]`` [D_k+1, D_k], ``biases[k]`` [D_k+1]: returns the output and then the
-// hidden layers' activations (what the backward needs), the values of nn.Linear and nn.ReLU.
-std::vector<at::Tensor> mlp_relu(const at::Tensor &x, at::TensorList weights, at::TensorList biases) {
+}  // namespace
+
+// torch's entry to oneDNN's matrix product (ATen/native/mkldnn/Matmul.cpp; not in the installed
+// headers): result = beta * result + alpha * (mat1 @ mat2). Weak, so that a torch without it loads
+// this library all the same, its products then the BLAS ones.
+namespace at::native {
+TORCH_API void mkldnn_matmul(const Tensor &mat1, const Tensor &mat2, const Tensor &result, float beta, float alpha)
+    __attribute__((weak));
+}
+
+namespace {
+
+// ``a @ b`` (+ ``bias``, broadcast over the rows, where given): oneDNN where asked for and it applies
+// (float32, torch built with it), else torch's BLAS call.
+at::Tensor product(const at::Tensor &a, const at::Tensor &b, const at::Tensor *bias, bool onednn) {
+  if (onednn && a.scalar_type() == at::kFloat && at::native::mkldnn_matmul != nullptr) {
+    at::Tensor out = bias ? bias->expand({a.size(0), b.size(1)}).contiguous() : at::empty({a.size(0), b.size(1)}, a.options());
+    at::native::mkldnn_matmul(a, b, out, bias ? 1.f : 0.f, 1.f);
+    return out;
+  }
+  return bias ? at::addmm(*bias, a, b) : at::mm(a, b);
+}
+
+std::vector<at::Tensor> mlp_relu(const at::Tensor &x, at::TensorList weights, at::TensorList biases, bool onednn) {
   TORCH_CHECK(!weights.empty() && weights.size() == biases.size(),
               "quadtorch::mlp_relu: weights and biases: one of each per layer, at least one layer; got ",
               weights.size(), " weights and ", biases.size(), " biases");
@@ -597,18 +621,18 @@ std::vector<at::Tensor> mlp_relu(const at::Tensor &x, at::TensorList weights, at
   std::vector<at::Tensor> out(weights.size());
   at::Tensor h = x;
   for (size_t k = 0; k < last; k++) {
-    h = at::addmm(biases[k], h, weights[k].t());
+    h = product(h, weights[k].t(), &biases[k], onednn);
     h.relu_();
     out[k + 1] = h;
   }
-  out[0] = at::addmm(biases[last], h, weights[last].t());
+  out[0] = product(h, weights[last].t(), &biases[last], onednn);
   return out;
 }
 
 // The backward of ``mlp_relu``: ``grad`` [N, D_out] the output's gradient, ``hidden`` the activations
 // it returned; returns the gradients of x, of every weight and of every bias, in that order.
 std::vector<at::Tensor> mlp_relu_backward(const at::Tensor &grad, const at::Tensor &x, at::TensorList weights,
-                                          at::TensorList hidden) {
+                                          at::TensorList hidden, bool onednn) {
   const size_t layers = weights.size();
   TORCH_CHECK(layers >= 1 && hidden.size() == layers - 1,
               "quadtorch::mlp_relu_backward: hidden: one activation per hidden layer (", layers - 1, "), got ",
@@ -617,9 +641,9 @@ std::vector<at::Tensor> mlp_relu_backward(const at::Tensor &grad, const at::Tens
   at::Tensor g = grad;
   for (size_t k = layers; k-- > 0;) {
     const at::Tensor &in = k == 0 ? x : hidden[k - 1];
-    out[1 + k] = at::mm(g.t(), in);
+    out[1 + k] = product(g.t(), in, nullptr, onednn);
     out[1 + layers + k] = g.sum(0);
-    g = at::mm(g, weights[k]);
+    g = product(g, weights[k], nullptr, onednn);
     if (k > 0) g = at::threshold_backward(g, hidden[k - 1], 0);
   }
   out[0] = g;
