@@ -302,6 +302,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help="with --bptt-loop step: policy steps per compiled call (BPTT's algo.chunk; 1: one per step)")
     ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
                     help="the full model's gradient-free intervals in the C++ kernel (the config key native)")
+    ap.add_argument("--products", default="auto", choices=native.PRODUCTS,
+                    help="the policy op's matrix products in BPTT's compiled step (the config key products)")
     ap.add_argument("--reference", default=None,
                     help="the JSON of one run of scripts/jax_reference_speed.py (the authors' JAX code on this "
                          "machine): also print each cell as a ratio to it")
@@ -315,6 +317,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.threads:
         torch.set_num_threads(args.threads)
     native.use(native.from_config(args.native))
+    native.use_products(args.products)
     device = resolve_device(args.device)
     dtype = torch.float32 if args.dtype == "float32" else torch.float64
     envs = [int(x) for x in args.envs.split(",") if x]
@@ -357,7 +360,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
-            json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(), steps=args.steps,
+            json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(),
+                            products="onednn" if native.onednn_products() else "blas", steps=args.steps,
                             loop=cell_loop(r["mode"]),
                             chunk=cell_chunk(r["mode"]))
                        for r in rows], f, indent=2)
