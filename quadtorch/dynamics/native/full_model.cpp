@@ -613,6 +613,9 @@ at::Tensor product(const at::Tensor &a, const at::Tensor &b, const at::Tensor *b
   return bias ? at::addmm(*bias, a, b) : at::mm(a, b);
 }
 
+// ``x`` [N, D], ``weights[k]`` [D_k+1, D_k], ``biases[k]`` [D_k+1]: returns the output and then the
+// hidden layers' activations (what the backward needs), the values of nn.Linear and nn.ReLU (to
+// rounding with ``onednn``).
 std::vector<at::Tensor> mlp_relu(const at::Tensor &x, at::TensorList weights, at::TensorList biases, bool onednn) {
   TORCH_CHECK(!weights.empty() && weights.size() == biases.size(),
               "quadtorch::mlp_relu: weights and biases: one of each per layer, at least one layer; got ",
