@@ -298,3 +298,24 @@ def test_sim_speed_refuses_a_reference_without_cells_naming_the_option(tmp_path,
     with pytest.raises(SystemExit):
         main(["--envs", "1", "--modes", "sim", "--no-compile", "--reference", str(ref)])
     assert "--reference" in capsys.readouterr().err
+
+
+def test_products_times_both_choices_and_restores_the_configured_one(capsys):
+    """``quadtorch.bench.products``: the op forward, and forward and backward, with BLAS and oneDNN
+    products per batch size, the ratio printed, the process's choice as it was afterwards; bad batch
+    sizes refused naming the option."""
+    from quadtorch.bench import products
+    from quadtorch.dynamics import native
+
+    if not native.prepare():
+        pytest.skip("no C++ compiler builds the native kernels here")
+    before = native.products()
+    rows = products.main(["--rows", "8", "--hidden", "16", "--seconds", "0.01"])
+    assert [(r["rows"], r["backward"]) for r in rows] == [(8, False), (8, True)]
+    assert all(r["blas_s"] > 0 and r["onednn_s"] > 0 for r in rows)
+    assert native.products() == before
+    out = capsys.readouterr().out
+    assert "| 8 | forward and backward |" in out and "products=auto here:" in out
+    with pytest.raises(SystemExit):
+        products.main(["--rows", "0"])
+    assert "--rows" in capsys.readouterr().err
