@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--rows", default="8,10,32,100,1000", help="comma-separated batch sizes (environments)")
     ap.add_argument("--hidden", default="512,512", help="hidden layer widths of the policy")
     ap.add_argument("--obs", type=int, default=27, help="observation width (27: the state task)")
-    ap.add_argument("--seconds", type=float, default=0.5, help="minimum timing per cell")
+    ap.add_argument("--seconds", type=float, default=1.0, help="minimum timing per cell")
     args = ap.parse_args(argv)
     try:
         rows = [int(r) for r in args.rows.split(",") if r]

@@ -602,10 +602,15 @@ TORCH_API void mkldnn_matmul(const Tensor &mat1, const Tensor &mat2, const Tenso
 
 namespace {
 
+// a product from which oneDNN's call, which costs about 10 us more than MKL's, gains (multiply-adds;
+// on an AMD Zen 5: docs/benchmarks.md, session 34)
+constexpr int64_t ONEDNN_MIN_PRODUCT = int64_t(1) << 20;
+
 // ``a @ b`` (+ ``bias``, broadcast over the rows, where given): oneDNN where asked for and it applies
-// (float32, torch built with it), else torch's BLAS call.
+// (float32, torch built with it, a product of at least ONEDNN_MIN_PRODUCT), else torch's BLAS call.
 at::Tensor product(const at::Tensor &a, const at::Tensor &b, const at::Tensor *bias, bool onednn) {
-  if (onednn && a.scalar_type() == at::kFloat && at::native::mkldnn_matmul != nullptr) {
+  if (onednn && a.scalar_type() == at::kFloat && a.size(0) * a.size(1) * b.size(1) >= ONEDNN_MIN_PRODUCT &&
+      at::native::mkldnn_matmul != nullptr) {
     at::Tensor out = bias ? bias->expand({a.size(0), b.size(1)}).contiguous() : at::empty({a.size(0), b.size(1)}, a.options());
     at::native::mkldnn_matmul(a, b, out, bias ? 1.f : 0.f, 1.f);
     return out;
