@@ -314,22 +314,18 @@ def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: d}
 
 
-def _resolved_products(value: Any) -> Any:
-    from quadtorch.dynamics import native
-
-    return ("onednn" if native._onednn_by_default() else "blas") if value == "auto" else value
-
-
 def resume_changes(stored: dict, cfg: DictConfig) -> list[str]:
     """The keys whose value differs between a checkpoint's configuration and ``cfg`` and that would
     alter the result (everything but :data:`RESUME_MUTABLE`), as ``key: stored -> given``."""
+    from quadtorch.dynamics import native
+
     old, new = _flatten(stored), _flatten(OmegaConf.to_container(cfg, resolve=True))
     old.setdefault("native", False)     # stored before the C++ full model: those runs ran the torch code
     old.setdefault("init_policy", None)  # stored before fine-tuning: started from a fresh network
     # the products as this machine resolves them (auto: by the CPU, native.use_products); stored before
     # the choice, a run multiplied with BLAS
-    old["products"], new["products"] = (_resolved_products(old.get("products", "blas")),
-                                        _resolved_products(new.get("products", "auto")))
+    old["products"], new["products"] = (native.resolved_products(old.get("products", "blas")),
+                                        native.resolved_products(new.get("products", "auto")))
     if old.get("algo.name") == "bptt":
         old.setdefault("algo.loop", "step")  # stored before the one-call window: one call per step
         old.setdefault("algo.chunk", 1)      # stored before chunks: one compiled call per step

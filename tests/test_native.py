@@ -502,8 +502,35 @@ def test_the_products_choice_is_checked_by_name_and_auto_follows_the_cpu(product
     info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
     vendor = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("vendor_id")), "")
     x86 = platform.machine().lower() in ("x86_64", "amd64")
-    assert native.onednn_products() == (x86 and vendor not in ("", "GenuineIntel")
-                                        and torch.backends.mkldnn.is_available())
+    assert native.onednn_products() == (x86 and vendor not in ("", "GenuineIntel") and native.onednn_available())
+    assert native.resolved_products("blas") == "blas"
+    assert native.resolved_products("onednn") == ("onednn" if native.onednn_available() else "blas")
+
+
+def test_onednn_products_of_a_wide_layer_are_onednns_and_agree_with_torchs_layers(products):
+    """The paper's 512x512 layer at 64 rows (products above the op's 2^20 multiply-adds, where it
+    takes oneDNN's): the values and every gradient of nn.Linear and nn.ReLU to float rounding, and not
+    BLAS's bit for bit (so the oneDNN product ran)."""
+    if not native.onednn_available():
+        pytest.skip("this torch does not export the oneDNN product")
+    from quadtorch.policies.mlp import MLPPolicy
+
+    torch.manual_seed(0)
+    p = MLPPolicy(27, [512, 512], torch.tensor([9.81, 0.0, 0.0, 0.0]))
+    weights, biases = _layers(p)
+    x = torch.randn(64, 27, requires_grad=True)
+    w = torch.randn(64, 4)
+    results = {}
+    for choice in ("blas", "onednn"):
+        products(choice)
+        out = native.mlp_relu(x, weights, biases)
+        results[choice] = (out, *torch.autograd.grad((out * w).sum(), [x, *weights, *biases]))
+    want = p.net(x)
+    torch.testing.assert_close(results["blas"][0], want, rtol=0, atol=0)
+    g_want = torch.autograd.grad((want * w).sum(), [x, *weights, *biases])
+    for a, b in zip(results["onednn"], (want, *g_want)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    assert not all(torch.equal(a, b) for a, b in zip(results["onednn"], results["blas"]))
 
 
 def test_the_mlp_op_passes_gradcheck_and_refuses_unpaired_layers_by_name():

@@ -116,6 +116,7 @@ def test_a_change_of_products_is_refused_on_resume_as_this_machine_resolves_them
 
     for onednn in (True, False):
         monkeypatch.setattr(native, "_onednn_by_default", lambda: onednn)
+        monkeypatch.setattr(native, "onednn_available", lambda: True)
         auto_is = "onednn" if onednn else "blas"
         stored = OmegaConf.to_container(load_config([]), resolve=True)
         assert resume_changes(stored, load_config([f"products={auto_is}"])) == []

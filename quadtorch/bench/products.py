@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 results.append({"rows": n, "backward": backward, **{f"{c}_s": v for c, v in t.items()}})
     finally:
         native.use_products(before)
-    print(f"products=auto here: {'onednn' if native._onednn_by_default() else 'blas'}; "
+    print(f"products=auto here: {native.resolved_products('auto')}; "
           f"{torch.get_num_threads()} threads, torch {torch.__version__}\n")
     print("| rows | pass | BLAS steps/s | oneDNN steps/s | oneDNN / BLAS |")
     print("|---|---|---|---|---|")

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import hashlib
 import math
 import os
@@ -396,7 +397,31 @@ def use_products(mode: str) -> None:
     if mode not in PRODUCTS:
         raise ConfigError("products", f"must be one of {PRODUCTS}, got {mode!r}")
     _products = mode
-    _onednn = _onednn_by_default() if mode == "auto" else mode == "onednn"
+    _onednn = resolved_products(mode) == "onednn"
+
+
+def resolved_products(mode: str) -> str:
+    """What ``mode`` (one of :data:`PRODUCTS`) multiplies with on this machine: ``onednn`` or ``blas``
+    (``onednn`` without torch's entry to it runs BLAS's products: :func:`onednn_available`)."""
+    if mode == "auto":
+        return "onednn" if _onednn_by_default() else "blas"
+    return "onednn" if mode == "onednn" and onednn_available() else "blas"
+
+
+# torch's exported entry to oneDNN's matrix product, which the library's op calls (full_model.cpp)
+_ONEDNN_SYMBOL = "_ZN2at6native13mkldnn_matmulERKNS_6TensorES3_S3_ff"
+
+
+@functools.cache
+def onednn_available() -> bool:
+    """Whether this torch exports the oneDNN product the op calls (a symbol of ATen's, not of its
+    public headers; the library declares it weak and multiplies with BLAS without it)."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    try:
+        return hasattr(ctypes.CDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so")), _ONEDNN_SYMBOL)
+    except OSError:
+        return False
 
 
 def products() -> str:
@@ -410,7 +435,7 @@ def onednn_products() -> bool:
 
 
 def _onednn_by_default() -> bool:
-    if platform.machine().lower() not in ("x86_64", "amd64") or not torch.backends.mkldnn.is_available():
+    if platform.machine().lower() not in ("x86_64", "amd64") or not onednn_available():
         return False
     vendor = ""
     with contextlib.suppress(OSError):
