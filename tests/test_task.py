@@ -765,6 +765,35 @@ def test_compiled_rollout_agrees_with_the_eager_one():
     assert torch.equal(got.truncated, want.truncated) and torch.equal(want.truncated, torch.full((3,), 2))
 
 
+@pytest.mark.parametrize("choice", ["onednn", "blas"])
+def test_compiled_rollout_of_a_large_batch_runs_the_policy_op_with_onednn_only(choice, monkeypatch):
+    """Without a gradient (the one-call rollout) the policy's ReLU layers run as the native op only
+    with oneDNN's products and from ``MLP_MIN_ROWS`` rows on; the rollout's values are the eager
+    ones to float rounding either way."""
+    if not native.prepare():
+        pytest.skip("no C++ compiler builds the native kernels here")
+    before = native.products()
+    native.use_products(choice)
+    try:
+        n = native.MLP_MIN_ROWS
+        x = torch.randn(n, 6)
+        params = tuple(torch.randn(4, 6, requires_grad=True) for _ in range(1))
+        with torch.no_grad(), monkeypatch.context() as m:
+            m.setattr(torch.compiler, "is_compiling", lambda: True)
+            assert native.fused_mlp(x, params) == (choice == "onednn" and native.onednn_products())
+            assert not native.fused_mlp(x[:-1], params)
+        torch.manual_seed(0)
+        eager, compiled = (make_task(num_envs=n, grad="none", seed=1, compile=c) for c in (False, True))
+        policy = MLPPolicy(eager.obs_dim, [64, 64], eager.u_hover)
+        with torch.no_grad():
+            want_obs, want = eager.rollout(12, policy)
+            got_obs, got = compiled.rollout(12, policy)
+        torch.testing.assert_close(got_obs, want_obs, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(got.reward, want.reward, rtol=1e-4, atol=1e-6)
+    finally:
+        native.use_products(before)
+
+
 def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypatch):
     """A one-call loop (rollout or BPTT window) of at most two environments on the CPU is compiled
     with every kernel on one thread (its own torch.compile, keyed by the batch size); larger batches

@@ -76,10 +76,11 @@ class MLPPolicy(nn.Module):
         return self.net(obs)
 
     def forward_fused(self, obs: Tensor) -> Tensor:
-        """:meth:`forward` for a graph whose inductor code is scalar (the compiled per-step BPTT graph
-        on the CPU, :class:`~quadtorch.tasks.runner.Stepper`): the ReLU layers as the native library's
-        op where :func:`~quadtorch.dynamics.native.fused_mlp` allows it, else :meth:`forward`. The
-        same values, the gradients to float rounding."""
+        """:meth:`forward` for the stepper's compiled graphs on the CPU (the per-step BPTT graph, whose
+        inductor code is scalar, and, with oneDNN's products, the gradient-free loops:
+        :class:`~quadtorch.tasks.runner.Stepper`): the ReLU layers as the native library's op where
+        :func:`~quadtorch.dynamics.native.fused_mlp` allows it, else :meth:`forward`. The same values
+        (to float rounding with oneDNN's products), the gradients to float rounding."""
         if torch.compiler.is_compiling() and self.activation == "relu":
             layers = list(self.net)
             linears = layers[1 if self._has_inputs else 0::2]         # Linear, ReLU, ..., Linear

@@ -531,7 +531,9 @@ class Stepper:
 
         def body(i, reward, terminated, truncated, bad, *flat):
             state, obs = tree_unflatten(list(flat), spec)
-            u = policy(obs) if policy is not None else action
+            # a policy with a forward_fused runs it: with oneDNN's products, its ReLU layers as one op
+            u = (policy.forward_fused(obs) if hasattr(policy, "forward_fused") else policy(obs)) \
+                if policy is not None else action
             at = i.reshape(1)
             noise, obs_rand, wind_rand = tree_unflatten([None if x is None else x.index_select(0, at)[0] for x in leaves], tree)
             state, obs, r, term, trunc, _ = task.step_core(state, u, noise, "none", obs_rand, wind_rand)
