@@ -369,14 +369,15 @@ def mlp_min_rows() -> int:
 def fused_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
     """Whether a ReLU MLP of ``params`` on ``x`` ``[N, D]`` runs as ``quadtorch::mlp_relu``: inside a
     graph that ``torch.compile`` traces (not an export) with a gradient to its parameters or, with
-    oneDNN's products, without one (the gradient-free loops, whose SIMD code beat the op's BLAS
+    oneDNN's products (float32), without one (the gradient-free loops, whose SIMD code beat the op's BLAS
     products but not oneDNN's: docs/benchmarks.md, sessions 28 and 34), on the CPU, in float32/64,
     with at least :func:`mlp_min_rows` rows (without a gradient :data:`MLP_MIN_ROWS`: at 10 rows the
     loop's own code was faster), the library built or being built. Eager calls keep
     torch's modules: the op gains only against inductor's code."""
     grad = torch.is_grad_enabled() and any(p.requires_grad for p in (x, *params))
     return (torch.compiler.is_compiling() and not torch.compiler.is_exporting() and x.dim() == 2
-            and (grad or _onednn) and x.shape[0] >= (mlp_min_rows() if grad else MLP_MIN_ROWS)
+            and (grad or (_onednn and x.dtype == torch.float32))
+            and x.shape[0] >= (mlp_min_rows() if grad else MLP_MIN_ROWS)
             and all(p.dtype == x.dtype for p in params)
             and _usable((x, *params), graph=grad))
 
