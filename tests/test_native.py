@@ -507,6 +507,13 @@ def test_the_products_choice_is_checked_by_name_and_auto_follows_the_cpu(product
     assert native.resolved_products("onednn") == ("onednn" if native.onednn_available() else "blas")
 
 
+def test_onednn_products_without_torchs_entry_warn_and_stay_blas(products, monkeypatch):
+    monkeypatch.setattr(native, "onednn_available", lambda: False)
+    with pytest.warns(UserWarning, match="products=onednn"):
+        products("onednn")
+    assert not native.onednn_products()
+
+
 def test_onednn_products_of_a_wide_layer_are_onednns_and_agree_with_torchs_layers(products):
     """The paper's 512x512 layer at 64 rows (products above the op's 2^20 multiply-adds, where it
     takes oneDNN's): the values and every gradient of nn.Linear and nn.ReLU to float rounding, and not

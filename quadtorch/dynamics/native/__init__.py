@@ -369,8 +369,8 @@ def mlp_min_rows() -> int:
 def fused_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
     """Whether a ReLU MLP of ``params`` on ``x`` ``[N, D]`` runs as ``quadtorch::mlp_relu``: inside a
     graph that ``torch.compile`` traces (not an export) with a gradient to its parameters or, with
-    oneDNN's products (float32), without one (the gradient-free loops, whose SIMD code beat the op's BLAS
-    products but not oneDNN's: docs/benchmarks.md, sessions 28 and 34), on the CPU, in float32/64,
+    oneDNN's products (float32), without one (the gradient-free loops, whose SIMD code beat the op's
+    BLAS products but not oneDNN's: docs/benchmarks.md, sessions 28 and 34), on the CPU, in float32/64,
     with at least :func:`mlp_min_rows` rows (without a gradient :data:`MLP_MIN_ROWS`: at 10 rows the
     loop's own code was faster), the library built or being built. Eager calls keep
     torch's modules: the op gains only against inductor's code."""
@@ -396,11 +396,14 @@ def use_products(mode: str) -> None:
     """Choose the matrix products of ``quadtorch::mlp_relu`` (the configuration's ``products`` key):
     ``blas`` (torch's BLAS, as nn.Linear), ``onednn`` (oneDNN's) or ``auto``: oneDNN on x86 CPUs that
     are not Intel's, where the MKL of torch's wheels runs a slower code path than the CPU supports
-    (on an AMD Zen 5 the policy's products ran 1.5-2.4x faster: docs/benchmarks.md, session 34), BLAS
-    elsewhere. A process-wide choice, as :func:`use`; graphs traced before a change are traced again."""
+    (docs/benchmarks.md, session 34), BLAS elsewhere. A process-wide choice, as :func:`use`; graphs
+    traced before a change are traced again."""
     global _products, _onednn
     if mode not in PRODUCTS:
         raise ConfigError("products", f"must be one of {PRODUCTS}, got {mode!r}")
+    if mode == "onednn" and not onednn_available():
+        warnings.warn("products=onednn: this torch does not export oneDNN's product (at::native::mkldnn_matmul, "
+                      "or torch was built without oneDNN); the policy's products stay BLAS's", stacklevel=2)
     _products = mode
     _onednn = resolved_products(mode) == "onednn"
 
