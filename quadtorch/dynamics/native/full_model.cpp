@@ -602,8 +602,8 @@ TORCH_API void mkldnn_matmul(const Tensor &mat1, const Tensor &mat2, const Tenso
 
 namespace {
 
-// a product from which oneDNN's call, which costs about 10 us more than MKL's, gains (multiply-adds;
-// on an AMD Zen 5: docs/benchmarks.md, session 34)
+// the product (in multiply-adds) from which oneDNN's call, dearer than MKL's, gains
+// (docs/benchmarks.md, session 34)
 constexpr int64_t ONEDNN_MIN_PRODUCT = int64_t(1) << 20;
 
 // ``a @ b`` (+ ``bias``, broadcast over the rows, where given): oneDNN where asked for and it applies
