@@ -24,8 +24,9 @@ compile: true          # torch.compile the simulator step (reward, observation, 
 native: auto           # the full model in a C++ kernel on the CPU (grad=full: with its backward), and the policy's ReLU
                        # layers in BPTT's compiled per-step graph: auto (where a C++ compiler builds it, else the torch code with a
                        # warning) | true (required) | false (torch code)
-products: auto         # the policy's matrix products in BPTT's compiled step (native's op): auto (oneDNN on x86 CPUs
-                       # that are not Intel's, where MKL takes a slower path; else BLAS) | onednn | blas
+products: auto         # the policy's matrix products in native's op (BPTT's compiled step; with oneDNN also the one-call
+                       # rollout): auto (oneDNN on x86 CPUs that are not Intel's, where MKL takes a slower path; else
+                       # BLAS) | onednn | blas
 threads: null          # torch.set_num_threads; null keeps torch's default
 time_limit_s: null     # stop training once its wall time (evaluation excluded) exceeds this
 resume: null           # path of a checkpoint to continue from

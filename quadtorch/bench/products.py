@@ -3,8 +3,8 @@
     python -m quadtorch.bench.products                      # the paper's 27-512-512-4 policy
     python -m quadtorch.bench.products --rows 8,100,1000 --hidden 256,256
 
-Times ``quadtorch::mlp_relu`` (the op BPTT's compiled step runs the policy's ReLU layers as, from
-``native.mlp_min_rows()`` environments on) forward, and forward and backward, with each choice of the
+Times ``quadtorch::mlp_relu`` (the op BPTT's compiled step, and with oneDNN's products the one-call
+rollout, runs the policy's ReLU layers as: :func:`quadtorch.dynamics.native.fused_mlp`) forward, and forward and backward, with each choice of the
 configuration's ``products`` key, in turns in one process (``torch.utils.benchmark``, medians), and
 prints the steps per second of one policy step per row and oneDNN's speed over BLAS's. ``auto``
 takes oneDNN on x86 CPUs that are not Intel's (:func:`quadtorch.dynamics.native.use_products`); where

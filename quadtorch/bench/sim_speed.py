@@ -303,7 +303,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
                     help="the full model's gradient-free intervals in the C++ kernel (the config key native)")
     ap.add_argument("--products", default="auto", choices=native.PRODUCTS,
-                    help="the policy op's matrix products in BPTT's compiled step (the config key products)")
+                    help="the policy op's matrix products in BPTT's compiled step and, with oneDNN's, the one-call "
+                         "rollout (the config key products)")
     ap.add_argument("--reference", default=None,
                     help="the JSON of one run of scripts/jax_reference_speed.py (the authors' JAX code on this "
                          "machine): also print each cell as a ratio to it")
@@ -361,7 +362,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
             json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(),
-                            products="onednn" if native.onednn_products() else "blas", steps=args.steps,
+                            products=native.resolved_products(native.products()), steps=args.steps,
                             loop=cell_loop(r["mode"]),
                             chunk=cell_chunk(r["mode"]))
                        for r in rows], f, indent=2)

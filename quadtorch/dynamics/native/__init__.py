@@ -25,9 +25,10 @@ dynamics do in ``auto``) runs it in a thread: eager calls wait for it, while gra
 (:func:`_wait_for_build`). So the build overlaps a run's first compile instead of preceding it.
 
 The library holds one more op, unrelated to the vehicle: ``quadtorch::mlp_relu``, the policy's ReLU
-MLP forward and backward with torch's vectorised kernels, which
-:meth:`~quadtorch.policies.MLPPolicy.forward_fused` calls in BPTT's compiled per-step graph
-(:func:`fused_mlp`), where inductor writes scalar code.
+MLP forward and backward with torch's vectorised kernels and BLAS's or oneDNN's products
+(:func:`use_products`), which :meth:`~quadtorch.policies.MLPPolicy.forward_fused` calls in BPTT's
+compiled per-step graph, where inductor writes scalar code, and, with oneDNN's products, in the
+one-call gradient-free rollout (:func:`fused_mlp`).
 """
 from __future__ import annotations
 
@@ -120,15 +121,18 @@ def _compiler() -> str | None:
     return None
 
 
-def _cpu_key() -> str:
-    """What the built library depends on besides its source and flags (-march=native: the CPU)."""
-    flags = ""
+def _cpuinfo_line(field: str) -> str:
+    """The first line of ``/proc/cpuinfo`` for ``field`` (``""`` where there is none)."""
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = line
-                break
-    return f"{platform.machine()} {flags}"
+            if line.startswith(field):
+                return line
+    return ""
+
+
+def _cpu_key() -> str:
+    """What the built library depends on besides its source and flags (-march=native: the CPU)."""
+    return f"{platform.machine()} {_cpuinfo_line('flags')}"
 
 
 def cache_dir() -> Path:
@@ -361,9 +365,11 @@ MLP_MIN_ROWS = 32
 MLP_MIN_ROWS_ONEDNN = 8
 
 
-def mlp_min_rows() -> int:
-    """The batch from which :func:`fused_mlp` runs the op, for the products in use."""
-    return MLP_MIN_ROWS_ONEDNN if _onednn else MLP_MIN_ROWS
+def mlp_min_rows(grad: bool = True) -> int:
+    """The batch from which :func:`fused_mlp` runs the op, for the products in use, in a graph with a
+    gradient or (``grad=False``) without one, where oneDNN's products start at :data:`MLP_MIN_ROWS`
+    (below it the gradient-free loop's own code was faster: docs/benchmarks.md, session 34)."""
+    return MLP_MIN_ROWS_ONEDNN if _onednn and grad else MLP_MIN_ROWS
 
 
 def fused_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
@@ -371,13 +377,12 @@ def fused_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
     graph that ``torch.compile`` traces (not an export) with a gradient to its parameters or, with
     oneDNN's products (float32), without one (the gradient-free loops, whose SIMD code beat the op's
     BLAS products but not oneDNN's: docs/benchmarks.md, sessions 28 and 34), on the CPU, in float32/64,
-    with at least :func:`mlp_min_rows` rows (without a gradient :data:`MLP_MIN_ROWS`: at 10 rows the
-    loop's own code was faster), the library built or being built. Eager calls keep
+    with at least :func:`mlp_min_rows` rows, the library built or being built. Eager calls keep
     torch's modules: the op gains only against inductor's code."""
     grad = torch.is_grad_enabled() and any(p.requires_grad for p in (x, *params))
     return (torch.compiler.is_compiling() and not torch.compiler.is_exporting() and x.dim() == 2
             and (grad or (_onednn and x.dtype == torch.float32))
-            and x.shape[0] >= (mlp_min_rows() if grad else MLP_MIN_ROWS)
+            and x.shape[0] >= mlp_min_rows(grad)
             and all(p.dtype == x.dtype for p in params)
             and _usable((x, *params), graph=grad))
 
@@ -393,7 +398,8 @@ _products = "auto"
 
 
 def use_products(mode: str) -> None:
-    """Choose the matrix products of ``quadtorch::mlp_relu`` (the configuration's ``products`` key):
+    """Choose the matrix products of ``quadtorch::mlp_relu`` (the configuration's ``products`` key;
+    where the op runs: :func:`fused_mlp`):
     ``blas`` (torch's BLAS, as nn.Linear), ``onednn`` (oneDNN's) or ``auto``: oneDNN on x86 CPUs that
     are not Intel's, where the MKL of torch's wheels runs a slower code path than the CPU supports
     (docs/benchmarks.md, session 34), BLAS elsewhere. A process-wide choice, as :func:`use`; graphs
@@ -445,12 +451,7 @@ def onednn_products() -> bool:
 def _onednn_by_default() -> bool:
     if platform.machine().lower() not in ("x86_64", "amd64") or not onednn_available():
         return False
-    vendor = ""
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("vendor_id"):
-                vendor = line.split(":", 1)[1].strip()
-                break
+    vendor = _cpuinfo_line("vendor_id").partition(":")[2].strip()
     return vendor not in ("", "GenuineIntel")
 
 
