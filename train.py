@@ -7,6 +7,10 @@ directory (``outputs/<algo>_<obs>/<date>/``): TensorBoard events, ``curve.csv``,
 """
 from __future__ import annotations
 
+if __name__ == "__main__":     # first: glibc reads the setting only at process start (quadtorch.launch)
+    from quadtorch.launch import relaunch_with_tuned_malloc
+    relaunch_with_tuned_malloc()
+
 import json
 import sys
 

@@ -18,6 +18,10 @@ configuration of ``conf/`` plus the overrides (the observation type follows the 
 """
 from __future__ import annotations
 
+if __name__ == "__main__":     # first: glibc reads the setting only at process start (quadtorch.launch)
+    from quadtorch.launch import relaunch_with_tuned_malloc
+    relaunch_with_tuned_malloc()
+
 import json
 import math
 import sys

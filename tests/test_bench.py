@@ -202,6 +202,7 @@ def test_iteration_cost_end_to_end(tmp_path):
 
 def test_sim_speed_runs_every_mode_and_prints_the_ratios(tmp_path, capsys):
     from quadtorch.bench.sim_speed import MODES, main
+    from quadtorch.launch import tcache_in_effect
 
     rows = main(["--envs", "1,3", "--steps", "4", "--repeats", "1", "--no-compile", "--hidden", "16",
                  "--json", str(tmp_path / "speed.json")])
@@ -213,7 +214,9 @@ def test_sim_speed_runs_every_mode_and_prints_the_ratios(tmp_path, capsys):
     assert len(ratio_rows) == 2                      # the speed table's row and the ratio table's
     by = {(r["envs"], r["mode"]): r["steps_per_s"] for r in rows}
     assert f"{by[(3, 'rollout')] / by[(3, 'policy')]:.2f}" in ratio_rows[1]
-    assert json.loads((tmp_path / "speed.json").read_text())[0]["steps"] == 4
+    data = json.loads((tmp_path / "speed.json").read_text())
+    assert data[0]["steps"] == 4
+    assert data[0]["tcache_count"] == tcache_in_effect()     # what this process runs with, recorded
 
 
 def test_sim_speed_passes_the_bptt_chunk_and_refuses_it_with_the_block_loop(tmp_path, capsys):

@@ -19,6 +19,10 @@ after ``--`` is a Hydra override of the training config (``conf/config.yaml``).
 """
 from __future__ import annotations
 
+if __name__ == "__main__":     # first: glibc reads the setting only at process start (quadtorch.launch)
+    from quadtorch.launch import relaunch_with_tuned_malloc
+    relaunch_with_tuned_malloc()
+
 import argparse
 import statistics
 import time

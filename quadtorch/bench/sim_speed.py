@@ -36,6 +36,10 @@ graph of a BPTT rollout is largest — above the memory in use before the rollou
 """
 from __future__ import annotations
 
+if __name__ == "__main__":     # first: glibc reads the setting only at process start (quadtorch.launch)
+    from quadtorch.launch import relaunch_with_tuned_malloc
+    relaunch_with_tuned_malloc()
+
 import argparse
 import ctypes
 import gc
@@ -53,6 +57,7 @@ from quadtorch.config import compose_task, resolve_device
 from quadtorch.dynamics import native
 from quadtorch.tasks.runner import TaskEnv, later_step_flags, with_requires_grad
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
+from quadtorch.launch import tcache_in_effect
 from quadtorch.policies import MLPPolicy
 
 POLICY_MODES = ("policy", "policy_grad")
@@ -74,7 +79,9 @@ def machine_description(device: torch.device) -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}"
+    tcache = tcache_in_effect()      # quadtorch.launch: what the commands set at their start
+    return f"{cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}" + \
+        (f", glibc tcache_count {tcache}" if tcache else "")
 
 
 class _MallInfo2(ctypes.Structure):
@@ -363,6 +370,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         with open(tmp, "w") as f:
             json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(),
                             products=native.resolved_products(native.products()), steps=args.steps,
+                            tcache_count=tcache_in_effect(),
                             loop=cell_loop(r["mode"]),
                             chunk=cell_chunk(r["mode"]))
                        for r in rows], f, indent=2)
