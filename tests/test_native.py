@@ -590,3 +590,44 @@ def test_a_compiled_policy_with_gradients_runs_its_layers_as_one_op_each_way():
         assert not fwd and not bwd
     fwd, bwd, _ = graphs(_policy(torch.float32), n, fused=False)
     assert not fwd and not bwd
+
+
+# ---------------------------------------------------------------- many steps' random numbers in one call
+@pytest.mark.parametrize("task, obs, overrides", [
+    ("hover", "state", {}),
+    ("hover", "state", {"noise": {"position": 0.01}, "wind": {"force_std": 0.05, "gust_std": 0.05},
+                        "randomization": {"thrust_scale": [0.95, 1.05], "drag_scale": [0.5, 1.5], "mass_scale": [0.9, 1.1]},
+                        "init": "mix"}),
+    ("hover", "features", {"noise": {"pixel": 1.0, "dropout": 0.1}}),
+    ("track", "state", {}),
+])
+def test_a_rollouts_draws_in_one_call_are_those_of_single_steps_bit_for_bit(task, obs, overrides):
+    """The op's draws for a rollout (``Stepper._draws``) are the numbers of as many ``draw_step`` calls,
+    bit for bit, and leave the generator where they leave it: resets, noise, gusts, vehicles."""
+    from conftest import make_task
+    from torch.utils._pytree import tree_flatten, tree_unflatten
+
+    stepper = make_task(num_envs=5, obs=obs, randomize=True, task_overrides=overrides, task=task).stepper
+    t = stepper.task
+    with native.using("on"):
+        for n in (1, 5, 17):
+            a, b = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+            assert native.step_draws(t.step_draw_plan(n, t.init), 3, torch.Generator(), t.dtype) is not None
+            got = stepper._draws(n, 12, a)
+            rows, spec = stepper._step_draws(n, 12, b)
+            want = tree_unflatten([None if c[0] is None else torch.stack(c) for c in zip(*rows)], spec)
+            (got_leaves, got_spec), (want_leaves, want_spec) = tree_flatten(got), tree_flatten(want)
+            assert got_spec == want_spec
+            for x, y in zip(got_leaves, want_leaves):
+                assert (x is None and y is None) or torch.equal(x, y)
+            assert torch.equal(a.get_state(), b.get_state())
+    with native.using("off"):      # the caller draws them itself
+        assert native.step_draws([(True, (2, 3))], 4, torch.Generator(), torch.float32) is None
+
+
+def test_the_draws_op_refuses_a_tensor_of_another_step_count_by_name():
+    with native.using("on"):
+        with pytest.raises(ValueError, match=r"out\[1\]"):
+            torch.ops.quadtorch.step_draws([torch.empty(4, 3), torch.empty(5, 3)], [1, 0], torch.Generator())
+        with pytest.raises(ValueError, match="normal"):
+            torch.ops.quadtorch.step_draws([torch.empty(4, 3)], [1, 0], torch.Generator())

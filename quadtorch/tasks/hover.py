@@ -329,16 +329,54 @@ class HoverTask:
     # ------------------------------------------------------------------ reset
     def draw_noise(self, n: int, init: str, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         """The ``(uniform, normal)`` numbers of ``n`` resets (:meth:`reset_from_noise` maps them)."""
-        # the pure distributions keep their random stream; a task's reference draws the last columns
-        width = _N_UNIFORM + (1 if init == "mix" else 0) + self.reference_noise_dim
+        return self.step_draws_from(self._draw(self._draw_plan(n, init, True, False), generator), True, False)[0]
+
+    def _draw_plan(self, n: int, init: str, reset: bool, noise: bool) -> list[tuple[bool, tuple[int, ...]]]:
+        """The random draws of one step, in their order, ``(normal, shape)`` each (``torch.randn`` where
+        ``normal``, else ``torch.rand``): a reset's where ``reset``, then the observation noise and the
+        gusts where ``noise`` (each where it is on)."""
+        plan = []
+        if reset:
+            # the pure distributions keep their random stream; a task's reference draws the last columns
+            plan += [(False, (n, _N_UNIFORM + (1 if init == "mix" else 0) + self.reference_noise_dim)),
+                     (True, (n, _N_NORMAL))]
+            if self.wind.active:                  # drawn after the rest: the initial states stay those without wind
+                plan.append((True, (n, self.wind.dim)))
+            if self.vehicle_rand.active:          # uniform numbers, carried behind the normal ones
+                plan.append((False, (n, self.vehicle_rand.dim)))
+        if noise:
+            plan += self.noise.plan(self.obs_mode, n, self.feature_points.shape[0])
+            if self.wind.gusting:
+                plan.append((True, (n, 3)))
+        return plan
+
+    def _draw(self, plan: list[tuple[bool, tuple[int, ...]]], generator: torch.Generator | None) -> list[Tensor]:
         kw = dict(generator=generator, device=self.device, dtype=self.dtype)
-        u = torch.rand(n, width, **kw)
-        g = torch.randn(n, _N_NORMAL, **kw)
-        if self.wind.active:                  # drawn after the rest: the initial states stay those without wind
-            g = torch.cat((g, torch.randn(n, self.wind.dim, **kw)), -1)
-        if self.vehicle_rand.active:          # uniform numbers, carried behind the normal ones
-            g = torch.cat((g, torch.rand(n, self.vehicle_rand.dim, **kw)), -1)
-        return u, g
+        return [torch.randn(*shape, **kw) if normal else torch.rand(*shape, **kw) for normal, shape in plan]
+
+    def step_draws_from(self, draws: list[Tensor], reset: bool = True, noise: bool = True):
+        """:meth:`draw_step`'s nested tuples ``(reset noise, observation noise, gusts)`` from the draws of
+        its plan (:meth:`step_draw_plan`), each with the same leading dimensions (one step's ``[N, ...]``
+        or many steps' ``[T, N, ...]``); ``None`` for what is not drawn."""
+        it = iter(draws)
+        reset_noise = obs_rand = gusts = None
+        if reset:
+            u, g = next(it), next(it)
+            if self.wind.active:
+                g = torch.cat((g, next(it)), -1)
+            if self.vehicle_rand.active:
+                g = torch.cat((g, next(it)), -1)
+            reset_noise = (u, g)
+        if noise:
+            obs_rand = self.noise.from_draws(self.obs_mode, it)
+            gusts = next(it) if self.wind.gusting else None
+        return reset_noise, obs_rand, gusts
+
+    def step_draw_plan(self, n: int, init: str) -> list[tuple[bool, tuple[int, ...]]]:
+        """The draws of :meth:`draw_step` with a generator and automatic resets, in its order:
+        ``(normal, shape)`` each, ``torch.randn`` where ``normal``, else ``torch.rand`` (what a loop
+        owner draws for many steps at once: :meth:`~quadtorch.tasks.runner.Stepper.rollout`)."""
+        return self._draw_plan(n, init, True, True)
 
     def reset_from_noise(self, uniform: Tensor, normal: Tensor, dist: "InitDistribution | InitMixture") -> TaskState:
         """Initial states from uniform ``[N, 10]`` (``[N, 11]`` for a mixture) and normal ``[N, 6]`` noise."""
@@ -590,7 +628,7 @@ class HoverTask:
         ``noise`` is the ``(uniform, normal)`` draw of :meth:`draw_noise`: the environments that end
         restart from the initial states it maps to (in the same compiled graph as the step).
         ``grad``: the gradient mode of this step (``None``: the task's). ``obs_rand``: the
-        observation noise's draw (:meth:`ObservationNoise.draw`), ``None`` when it is off;
+        observation noise's draw (:meth:`ObservationNoise.from_draws`), ``None`` when it is off;
         ``wind_rand``: the gusts' normal numbers ``[N, 3]`` (``None``: no gusts). ``init``: the
         distribution the ended episodes restart from (``None``: the task's)."""
         u = self.clip_action(action)
@@ -687,13 +725,11 @@ class HoverTask:
 
     def draw_step(self, n: int, init: str, generator: torch.Generator | None, auto_reset: bool = True):
         """One step's random numbers, in the order :meth:`step` draws them: the reset noise
-        (``None`` without ``auto_reset``), the observation noise and the gusts (each ``None`` when off)."""
-        noise = self.draw_noise(n, init, generator) if auto_reset else None
-        obs_rand = None if generator is None else self.noise.draw(
-            self.obs_mode, n, self.feature_points.shape[0], generator, self.device, self.dtype)
-        wind_rand = None if generator is None or not self.wind.gusting else torch.randn(
-            n, 3, generator=generator, device=self.device, dtype=self.dtype)
-        return noise, obs_rand, wind_rand
+        (``None`` without ``auto_reset``), the observation noise and the gusts (each ``None`` when off,
+        and without a generator)."""
+        noise = generator is not None
+        return self.step_draws_from(self._draw(self._draw_plan(n, init, auto_reset, noise), generator), auto_reset,
+                                    noise)
 
     def conform_state(self, state: TaskState) -> TaskState:
         """A stored state (a checkpoint's snapshot) on this task's device and dtype, with the

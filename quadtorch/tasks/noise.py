@@ -1,7 +1,7 @@
 """Observation noise: what a motion-capture system or a feature detector adds to the truth.
 
 Off by default (every level 0: the paper's task). The random numbers are drawn once per step
-from the step's generator (:meth:`ObservationNoise.draw`) and applied inside the pure step
+from the step's generator (the draws of :meth:`ObservationNoise.plan`) and applied inside the pure step
 (:meth:`ObservationNoise.apply`), so a seed fixes them and the step stays one compiled graph.
 The reward, termination and the privileged teacher's observation use the true state.
 
@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import torch
 from torch import Tensor
@@ -65,15 +65,23 @@ class ObservationNoise:
         """Width of ``TaskState.obs_noise``."""
         return STATE_NOISE_DIM if obs_mode == "state" and self.active("state") else 0
 
-    def draw(self, obs_mode: str, n: int, n_points: int, generator: torch.Generator, device, dtype
-             ) -> tuple[Tensor, Tensor | None] | None:
-        """The step's random numbers ``(normal, uniform)``, or ``None`` when no noise applies."""
+    def plan(self, obs_mode: str, n: int, n_points: int) -> list[tuple[bool, tuple[int, ...]]]:
+        """A step's random draws, ``(normal, shape)`` each (``torch.randn`` where ``normal``, else
+        ``torch.rand``), in their order; none when no noise applies."""
+        if not self.active(obs_mode):
+            return []
+        if obs_mode == "state":
+            return [(True, (n, STATE_NOISE_DIM))]
+        return [(True, (n, n_points, 2)), (False, (n, n_points, 4))]
+
+    def from_draws(self, obs_mode: str, draws: Iterator[Tensor]) -> tuple[Tensor, Tensor | None] | None:
+        """The step's random numbers ``(normal, uniform)`` (``None`` when no noise applies), taken from
+        ``draws``, the numbers of :meth:`plan` in its order."""
         if not self.active(obs_mode):
             return None
-        t = dict(generator=generator, device=device, dtype=dtype)
         if obs_mode == "state":
-            return torch.randn(n, STATE_NOISE_DIM, **t), None
-        return torch.randn(n, n_points, 2, **t), torch.rand(n, n_points, 4, **t)
+            return next(draws), None
+        return next(draws), next(draws)
 
     def state_noise(self, normal: Tensor) -> Tensor:
         """``[N, 9]`` noise of the state observation from standard normal numbers."""

@@ -340,7 +340,13 @@ class Stepper:
         return rows, spec
 
     def _draws(self, n: int, steps: int, generator: torch.Generator):
-        """``steps`` steps' random numbers, drawn in the order single steps draw them, stacked ``[T, ...]``."""
+        """``steps`` steps' random numbers, drawn in the order single steps draw them, stacked ``[T, ...]``:
+        on the CPU in one call of the native library where the task gives its draws as a plan
+        (:meth:`HoverTask.step_draw_plan`), else by as many calls of :meth:`HoverTask.draw_step`."""
+        task = self.task
+        if hasattr(task, "step_draw_plan") and \
+                (raw := native.step_draws(task.step_draw_plan(n, task.init), steps, generator, task.dtype)) is not None:
+            return task.step_draws_from(raw)
         rows, spec = self._step_draws(n, steps, generator)
         return tree_unflatten([None if c[0] is None else torch.stack(c) for c in zip(*rows)], spec)
 

@@ -358,6 +358,26 @@ class _MLPReLU(torch.autograd.Function):
         return grads[0], None, *grads[1:]
 
 
+_LIBRARY.define("step_draws(Tensor(a!)[] out, int[] normal, Generator? generator) -> ()")
+# Fills each ``out[k]`` ``[T, ...]`` step by step, draw by draw, with torch.randn's (``normal[k]``) or
+# torch.rand's numbers.
+
+
+def step_draws(plan: list[tuple[bool, tuple[int, ...]]], steps: int, generator: torch.Generator,
+               dtype: torch.dtype) -> list[Tensor] | None:
+    """``steps`` steps' random numbers of ``plan`` (one step's draws in their order, ``(normal, shape)``
+    each: ``torch.randn`` where ``normal``, else ``torch.rand``), ``[steps, *shape]`` each: the numbers
+    of as many steps drawing one by one from ``generator``, bit for bit, in one call of the library's
+    op instead of a Python call per draw. ``None`` where the op does not run (a generator off the CPU,
+    a dtype other than float32/64, ``native=false``, the library not loaded yet: a build under way is
+    not waited for), for the caller to draw them itself."""
+    if not (_ready and _enabled(generator.device, dtype)) or torch.compiler.is_compiling():
+        return None
+    out = [torch.empty((steps, *shape), dtype=dtype) for _, shape in plan]
+    torch.ops.quadtorch.step_draws(out, [int(normal) for normal, _ in plan], generator)
+    return out
+
+
 # the batch from which a compiled step runs the policy as mlp_relu: below it the op's fixed cost per
 # call exceeds what it saves (docs/benchmarks.md, "Levers measured in session 28"); with oneDNN's
 # products, which gain most over MKL's at a few rows, from fewer (session 34)

@@ -658,6 +658,28 @@ std::vector<at::Tensor> mlp_relu_backward(const at::Tensor &grad, const at::Tens
   return out;
 }
 
+// ``steps`` steps' random numbers at once, in the order the steps draw them one by one: for each
+// step t in turn, ``out[k][t]`` for each k in turn, standard normal where ``normal[k]``, else uniform
+// on [0, 1). torch.randn and torch.rand are ``empty(shape).normal_(0, 1)`` and ``.uniform_(0, 1)``,
+// and a row of a compact ``[T, ...]`` tensor is compact, so the numbers are theirs bit for bit; only
+// the Python call per draw is gone (the draws of a rollout at one environment cost a quarter of it).
+void step_draws(at::TensorList out, at::IntArrayRef normal, const std::optional<at::Generator> &generator) {
+  TORCH_CHECK_VALUE(out.size() == normal.size(), "quadtorch::step_draws: normal: one flag per tensor of out (",
+                    out.size(), "), got ", normal.size());
+  const int64_t steps = out.empty() ? 0 : out[0].size(0);
+  for (size_t k = 0; k < out.size(); k++)
+    TORCH_CHECK_VALUE(out[k].dim() >= 1 && out[k].size(0) == steps && out[k].is_contiguous() && out[k].is_cpu() &&
+                          out[k].is_floating_point(),
+                      "quadtorch::step_draws: out[", k, "]: a compact floating-point CPU tensor of ", steps,
+                      " rows (the steps), got ", out[k].sizes(), " ", out[k].scalar_type());
+  for (int64_t t = 0; t < steps; t++)
+    for (size_t k = 0; k < out.size(); k++) {
+      at::Tensor row = out[k].select(0, t);
+      if (normal[k]) row.normal_(0, 1, generator);
+      else row.uniform_(0, 1, generator);
+    }
+}
+
 }  // namespace
 
 // The schemas are defined in __init__.py (with the ops' fakes for tracing); these are their CPU kernels.
@@ -666,6 +688,7 @@ TORCH_LIBRARY_IMPL(quadtorch, CPU, m) {
   m.impl("full_interval_vjp", &full_interval_vjp);
   m.impl("mlp_relu", &mlp_relu);
   m.impl("mlp_relu_backward", &mlp_relu_backward);
+  m.impl("step_draws", &step_draws);
 }
 
 extern "C" {
