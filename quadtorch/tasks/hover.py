@@ -331,10 +331,13 @@ class HoverTask:
         """The ``(uniform, normal)`` numbers of ``n`` resets (:meth:`reset_from_noise` maps them)."""
         return self.step_draws_from(self._draw(self._draw_plan(n, init, True, False), generator), True, False)[0]
 
-    def _draw_plan(self, n: int, init: str, reset: bool, noise: bool) -> list[tuple[bool, tuple[int, ...]]]:
+    def _draw_plan(self, n: int, init: str, reset: bool, noise: bool) -> tuple[tuple[bool, tuple[int, ...]], ...]:
         """The random draws of one step, in their order, ``(normal, shape)`` each (``torch.randn`` where
         ``normal``, else ``torch.rand``): a reset's where ``reset``, then the observation noise and the
-        gusts where ``noise`` (each where it is on)."""
+        gusts where ``noise`` (each where it is on). Built once per argument set (a step draws every policy step)."""
+        plans, key = self.__dict__.setdefault("_draw_plans", {}), (n, init, reset, noise)
+        if (plan := plans.get(key)) is not None:
+            return plan
         plan = []
         if reset:
             # the pure distributions keep their random stream; a task's reference draws the last columns
@@ -348,9 +351,10 @@ class HoverTask:
             plan += self.noise.plan(self.obs_mode, n, self.feature_points.shape[0])
             if self.wind.gusting:
                 plan.append((True, (n, 3)))
+        plan = plans[key] = tuple(plan)
         return plan
 
-    def _draw(self, plan: list[tuple[bool, tuple[int, ...]]], generator: torch.Generator | None) -> list[Tensor]:
+    def _draw(self, plan: tuple[tuple[bool, tuple[int, ...]], ...], generator: torch.Generator | None) -> list[Tensor]:
         kw = dict(generator=generator, device=self.device, dtype=self.dtype)
         return [torch.randn(*shape, **kw) if normal else torch.rand(*shape, **kw) for normal, shape in plan]
 
@@ -372,7 +376,7 @@ class HoverTask:
             gusts = next(it) if self.wind.gusting else None
         return reset_noise, obs_rand, gusts
 
-    def step_draw_plan(self, n: int, init: str) -> list[tuple[bool, tuple[int, ...]]]:
+    def step_draw_plan(self, n: int, init: str) -> tuple[tuple[bool, tuple[int, ...]], ...]:
         """The draws of :meth:`draw_step` with a generator and automatic resets, in its order:
         ``(normal, shape)`` each, ``torch.randn`` where ``normal``, else ``torch.rand`` (what a loop
         owner draws for many steps at once: :meth:`~quadtorch.tasks.runner.Stepper.rollout`)."""
