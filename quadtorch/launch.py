@@ -3,9 +3,8 @@ memory blocks (its *tcache*).
 
 A compiled loop at a few environments allocates and frees a few hundred small blocks per step:
 tensor handles and buffers of inductor's generated code. glibc keeps only 7 freed blocks of each
-size for quick reuse, and the rest goes through its general free lists, which then cost about as
-much as the step itself. With more blocks kept (``glibc.malloc.tcache_count``) they are reused
-at once. glibc reads this setting only when a process starts (the ``GLIBC_TUNABLES`` environment
+size for quick reuse, and the rest goes through its general free lists, slower by far. With more
+blocks kept (``glibc.malloc.tcache_count``) they are reused at once. glibc reads this setting only when a process starts (the ``GLIBC_TUNABLES`` environment
 variable), so the commands (``train.py``, ``python -m quadtorch.evaluate``, the speed benchmarks)
 call :func:`relaunch_with_tuned_malloc` first: where the setting is not in the environment yet,
 it runs the same command again, at once, with the setting added (``os.execve``: same process id,

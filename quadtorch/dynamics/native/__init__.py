@@ -28,7 +28,9 @@ The library holds one more op, unrelated to the vehicle: ``quadtorch::mlp_relu``
 MLP forward and backward with torch's vectorised kernels and BLAS's or oneDNN's products
 (:func:`use_products`), which :meth:`~quadtorch.policies.MLPPolicy.forward_fused` calls in BPTT's
 compiled per-step graph, where inductor writes scalar code, and, with oneDNN's products, in the
-one-call gradient-free rollout (:func:`fused_mlp`).
+one-call gradient-free rollout (:func:`fused_mlp`). And one op of no model at all,
+``quadtorch::step_draws``: many steps' random numbers in one call (:func:`step_draws`), which the
+one-call loops draw before they start.
 """
 from __future__ import annotations
 
@@ -371,7 +373,7 @@ def step_draws(plan: list[tuple[bool, tuple[int, ...]]], steps: int, generator: 
     op instead of a Python call per draw. ``None`` where the op does not run (a generator off the CPU,
     a dtype other than float32/64, ``native=false``, the library not loaded yet: a build under way is
     not waited for), for the caller to draw them itself."""
-    if not (_ready and _enabled(generator.device, dtype)) or torch.compiler.is_compiling():
+    if not (plan and _ready and _enabled(generator.device, dtype)) or torch.compiler.is_compiling():
         return None
     out = [torch.empty((steps, *shape), dtype=dtype) for _, shape in plan]
     torch.ops.quadtorch.step_draws(out, [int(normal) for normal, _ in plan], generator)

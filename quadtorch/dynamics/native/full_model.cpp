@@ -662,7 +662,7 @@ std::vector<at::Tensor> mlp_relu_backward(const at::Tensor &grad, const at::Tens
 // step t in turn, ``out[k][t]`` for each k in turn, standard normal where ``normal[k]``, else uniform
 // on [0, 1). torch.randn and torch.rand are ``empty(shape).normal_(0, 1)`` and ``.uniform_(0, 1)``,
 // and a row of a compact ``[T, ...]`` tensor is compact, so the numbers are theirs bit for bit; only
-// the Python call per draw is gone (the draws of a rollout at one environment cost a quarter of it).
+// the Python call per draw is gone.
 void step_draws(at::TensorList out, at::IntArrayRef normal, const std::optional<at::Generator> &generator) {
   TORCH_CHECK_VALUE(out.size() == normal.size(), "quadtorch::step_draws: normal: one flag per tensor of out (",
                     out.size(), "), got ", normal.size());
