@@ -58,15 +58,20 @@ def tcache_count(environ: dict[str, str]) -> int | None:
     return count
 
 
+def _tunable(tunables: str) -> str | None:
+    """The value ``GLIBC_TUNABLES`` (``name=value`` items joined by ``:``) gives the tcache count, or ``None``."""
+    for item in tunables.split(":"):
+        name, _, value = item.partition("=")
+        if name == TUNABLE:
+            return value
+    return None
+
+
 def tcache_in_effect(environ: dict[str, str] | None = None) -> int | None:
     """The count ``GLIBC_TUNABLES`` sets in ``environ`` (default: this process's, which glibc read at
     its start), ``None`` where it sets none (glibc's default, 7)."""
-    tunables = (os.environ if environ is None else environ).get("GLIBC_TUNABLES", "")
-    for item in tunables.split(":"):
-        name, _, value = item.partition("=")
-        if name == TUNABLE and value.isdigit():
-            return int(value)
-    return None
+    value = _tunable((os.environ if environ is None else environ).get("GLIBC_TUNABLES", ""))
+    return int(value) if value is not None and value.isdigit() else None
 
 
 def tuned_environ(environ: dict[str, str]) -> dict[str, str] | None:
@@ -74,7 +79,7 @@ def tuned_environ(environ: dict[str, str]) -> dict[str, str] | None:
     change (``off``, or a count already set there)."""
     count = tcache_count(environ)
     tunables = environ.get("GLIBC_TUNABLES", "")
-    if count is None or any(t.partition("=")[0] == TUNABLE for t in tunables.split(":")):
+    if count is None or _tunable(tunables) is not None:
         return None
     env = dict(environ)
     env["GLIBC_TUNABLES"] = f"{tunables}:{TUNABLE}={count}" if tunables else f"{TUNABLE}={count}"
@@ -88,7 +93,7 @@ def relaunch_with_tuned_malloc() -> None:
         return
     argv = list(getattr(sys, "orig_argv", None) or [])
     # a script on standard input cannot be read twice; a frozen or embedded interpreter has no command
-    if len(argv) < 2 or "-" in argv[1:2] or not sys.executable:
+    if len(argv) < 2 or argv[1] == "-" or not sys.executable:
         return
     env = tuned_environ(dict(os.environ))
     if env is None:
