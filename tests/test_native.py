@@ -540,6 +540,62 @@ def test_onednn_products_of_a_wide_layer_are_onednns_and_agree_with_torchs_layer
     assert not all(torch.equal(a, b) for a, b in zip(results["onednn"], results["blas"]))
 
 
+def test_the_ops_own_products_of_a_few_rows_agree_with_torchs_layers(products):
+    """With ``products=onednn`` (float32) the op multiplies batches of at most ``OWN_MAX_ROWS`` rows
+    with the library's own products: at every such batch, and just above it (oneDNN's or BLAS's again),
+    the values and every gradient of nn.Linear and nn.ReLU to float rounding, with widths that are and
+    are not multiples of the products' 16 lanes; not BLAS's bit for bit (so its own products ran)."""
+    if not native.onednn_available():
+        pytest.skip("this torch does not export the oneDNN product (products=onednn stays BLAS)")
+    from quadtorch.policies.mlp import MLPPolicy
+
+    torch.manual_seed(0)
+    p = MLPPolicy(27, [64, 37], torch.tensor([9.81, 0.0, 0.0, 0.0]))
+    with torch.no_grad():
+        p.head.weight.normal_()
+    weights, biases = _layers(p)
+    for rows in range(1, native.OWN_MAX_ROWS + 2):
+        x = torch.randn(rows, 27, requires_grad=True)
+        w = torch.randn(rows, 4)
+        results = {}
+        for choice in ("blas", "onednn"):
+            products(choice)
+            out = native.mlp_relu(x, weights, biases)
+            results[choice] = (out, *torch.autograd.grad((out * w).sum(), [x, *weights, *biases]))
+        want = p.net(x)
+        g_want = torch.autograd.grad((want * w).sum(), [x, *weights, *biases])
+        for name, a, b in zip(["output", "x"] + [f"weight {k}" for k in range(3)] + [f"bias {k}" for k in range(3)],
+                              results["onednn"], (want, *g_want)):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5, msg=lambda m: f"{rows} rows, {name}: {m}")
+        if rows <= native.OWN_MAX_ROWS:
+            assert not torch.equal(results["onednn"][3], results["blas"][3]), rows     # the 64x37 layer's
+
+
+def test_compiled_graphs_run_the_mlp_op_for_the_batches_its_products_gain_at(products):
+    """Where :func:`native.fused_mlp` takes the op: with oneDNN's (and the library's own) products in
+    float32 from 2 rows with a gradient, and without one from 4 to ``OWN_MAX_ROWS`` rows and from
+    ``MLP_MIN_ROWS`` on; in float64, or with BLAS's products, from ``MLP_MIN_ROWS`` with a gradient only."""
+    if not native.prepare():
+        pytest.skip("no C++ compiler builds the native kernels here")
+    from unittest import mock
+
+    def fused(n, grad, dtype=torch.float32):
+        x = torch.randn(n, 6, dtype=dtype)
+        params = (torch.randn(4, 6, dtype=dtype, requires_grad=grad),)
+        with torch.set_grad_enabled(grad), mock.patch.object(torch.compiler, "is_compiling", lambda: True):
+            return native.fused_mlp(x, params)
+
+    rows = [1, 2, 3, 4, 16, 17, 31, 32, 100]
+    if native.onednn_available():
+        products("onednn")
+        assert [n for n in rows if fused(n, True)] == [2, 3, 4, 16, 17, 31, 32, 100]
+        assert [n for n in rows if fused(n, False)] == [4, 16, 32, 100]
+        assert [n for n in rows if fused(n, True, torch.float64)] == [32, 100]
+    products("blas")
+    assert [n for n in rows if fused(n, True)] == [32, 100]
+    assert not any(fused(n, False) for n in rows)
+
+
 def test_the_mlp_op_passes_gradcheck_and_refuses_unpaired_layers_by_name():
     p = _policy(torch.float64)
     weights, biases = _layers(p)

@@ -916,7 +916,7 @@ def test_compiled_window_step_compiles_once_and_agrees_with_eager_steps(fused, m
     if fused:
         if not native.prepare():
             pytest.skip("no C++ compiler builds the native kernels here")
-        monkeypatch.setattr(native, "mlp_min_rows", lambda grad=True: 1)
+        monkeypatch.setattr(native, "mlp_min_rows", lambda grad=True, dtype=None: 1)
     eager, policy, stepper, start, cost = _window_case(compile=False)
     compiled, _, cstepper, cstart, _ = _window_case(compile=True)
     _, want = stepper.window(start, 6, eager.generator, policy, "simple", cost, one_call=False)
@@ -939,7 +939,7 @@ def test_compiled_window_in_chunks_agrees_with_eager_steps(grad, fused, monkeypa
     if not native.prepare():
         pytest.skip("no C++ compiler builds the native kernels here (chunks need them)")
     if fused:
-        monkeypatch.setattr(native, "mlp_min_rows", lambda grad=True: 1)
+        monkeypatch.setattr(native, "mlp_min_rows", lambda grad=True, dtype=None: 1)
     eager, policy, stepper, start, cost = _window_case(compile=False, grad=grad)
     compiled, _, cstepper, cstart, _ = _window_case(compile=True, grad=grad)
     _, want = stepper.window(start, 5, eager.generator, policy, grad, cost, one_call=False)

@@ -6,7 +6,9 @@
 Times ``quadtorch::mlp_relu`` (the op BPTT's compiled step, and with oneDNN's products the one-call
 rollout, runs the policy's ReLU layers as: :func:`quadtorch.dynamics.native.fused_mlp`) forward, and forward and backward, with each choice of the
 configuration's ``products`` key, in turns in one process (``torch.utils.benchmark``, medians), and
-prints the steps per second of one policy step per row and oneDNN's speed over BLAS's. ``auto``
+prints the steps per second of one policy step per row and the ``onednn`` choice's speed over BLAS's
+(``onednn`` multiplies batches of at most ``native.OWN_MAX_ROWS`` rows with the library's own
+products). ``auto``
 takes oneDNN on x86 CPUs that are not Intel's (:func:`quadtorch.dynamics.native.use_products`); where
 this table says otherwise on a machine, set ``products`` by hand.
 """
@@ -39,7 +41,7 @@ def time_op(rows: int, dims: list[int], choice: str, backward: bool, seconds: fl
 
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rows", default="8,10,32,100,1000", help="comma-separated batch sizes (environments)")
+    ap.add_argument("--rows", default="1,4,10,16,32,100,1000", help="comma-separated batch sizes (environments)")
     ap.add_argument("--hidden", default="512,512", help="hidden layer widths of the policy")
     ap.add_argument("--obs", type=int, default=27, help="observation width (27: the state task)")
     ap.add_argument("--seconds", type=float, default=1.0, help="minimum timing per cell")
@@ -65,7 +67,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         native.use_products(before)
     print(f"products=auto here: {native.resolved_products('auto')}; "
           f"{torch.get_num_threads()} threads, torch {torch.__version__}\n")
-    print("| rows | pass | BLAS steps/s | oneDNN steps/s | oneDNN / BLAS |")
+    print(f"(onednn: oneDNN's products, and for at most {native.OWN_MAX_ROWS} rows the library's own)\n")
+    print("| rows | pass | BLAS steps/s | onednn steps/s | onednn / BLAS |")
     print("|---|---|---|---|---|")
     for r in results:
         name = "forward and backward" if r["backward"] else "forward"

@@ -17,6 +17,7 @@ runs the loop decides the rest:
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import torch
@@ -313,7 +314,7 @@ class Stepper:
             task.check_action(action, n)
         draws = self._draws(n, steps, generator)
         with torch.no_grad():
-            loop = self._rollout_block
+            loop = functools.partial(self._rollout_block, fused=False)    # eager: torch's layers, as single steps
             if self.compiled:
                 rows = self._loop_rows(n)
                 if rows not in self._blocks:
@@ -521,8 +522,9 @@ class Stepper:
         state, _ = tree_unflatten(list(out[4:]), spec)
         return state, out[1], out[3]
 
-    def _rollout_block(self, state: TaskState, steps: int, draws, policy, action):
-        """The loop of :meth:`rollout` (``torch.compile`` traces it whole)."""
+    def _rollout_block(self, state: TaskState, steps: int, draws, policy, action, fused: bool = True):
+        """The loop of :meth:`rollout` (``torch.compile`` traces it whole; eagerly torch's own while_loop
+        traces it too, which ``fused=False`` keeps to the policy's ``forward``)."""
         task = self.task
         n = state.t.shape[0]
         leaves, tree = tree_flatten(draws)
@@ -537,8 +539,8 @@ class Stepper:
 
         def body(i, reward, terminated, truncated, bad, *flat):
             state, obs = tree_unflatten(list(flat), spec)
-            # a policy with a forward_fused runs it: with oneDNN's products, its ReLU layers as one op
-            u = (policy.forward_fused(obs) if hasattr(policy, "forward_fused") else policy(obs)) \
+            # compiled, a policy with a forward_fused runs it: with oneDNN's products, its ReLU layers as one op
+            u = (policy.forward_fused(obs) if fused and hasattr(policy, "forward_fused") else policy(obs)) \
                 if policy is not None else action
             at = i.reshape(1)
             noise, obs_rand, wind_rand = tree_unflatten([None if x is None else x.index_select(0, at)[0] for x in leaves], tree)

@@ -189,9 +189,10 @@ def _library(required: bool = False):
             try:
                 path = _build()
                 lib = ctypes.CDLL(str(path))
-                if tuple(lib.quadtorch_layout(i) for i in range(4)) != (VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH,
-                                                                     GRAD_WIDTH):
-                    raise RuntimeError("full_model.cpp and its Python binding disagree on the parameter layout")
+                if tuple(lib.quadtorch_layout(i) for i in range(5)) != (VEHICLE_WIDTH, CONSTANT_WIDTH, STATE_WIDTH,
+                                                                     GRAD_WIDTH, OWN_MAX_ROWS):
+                    raise RuntimeError("full_model.cpp and its Python binding disagree on the parameter layout "
+                                       "or on OWN_MAX_ROWS")
                 torch.ops.load_library(str(path))      # registers the op's CPU kernel
                 _lib, _ready, _traceable = lib, True, True
             except Exception as err:       # whatever stops the build or the load: the torch code runs
@@ -381,17 +382,29 @@ def step_draws(plan: list[tuple[bool, tuple[int, ...]]], steps: int, generator: 
 
 
 # the batch from which a compiled step runs the policy as mlp_relu: below it the op's fixed cost per
-# call exceeds what it saves (docs/benchmarks.md, "Levers measured in session 28"); with oneDNN's
-# products, which gain most over MKL's at a few rows, from fewer (session 34)
+# call exceeds what it saves (docs/benchmarks.md, "Levers measured in session 28"). With oneDNN's
+# products (float32) the op multiplies at most OWN_MAX_ROWS rows with the library's own products
+# (full_model.cpp, ``rows``), faster than BLAS's and oneDNN's calls there, and runs from
+# MLP_MIN_ROWS_ONEDNN rows with a gradient, and without one (the one-call rollout, whose loop's own
+# code is faster at fewer rows and between the two ranges) from MLP_MIN_ROWS_NO_GRAD up to
+# OWN_MAX_ROWS and again from MLP_MIN_ROWS (docs/benchmarks.md, sessions 34 and 36).
 MLP_MIN_ROWS = 32
-MLP_MIN_ROWS_ONEDNN = 8
+MLP_MIN_ROWS_ONEDNN = 2
+MLP_MIN_ROWS_NO_GRAD = 4
+OWN_MAX_ROWS = 16
 
 
-def mlp_min_rows(grad: bool = True) -> int:
+def mlp_min_rows(grad: bool = True, dtype: torch.dtype = torch.float32) -> int:
     """The batch from which :func:`fused_mlp` runs the op, for the products in use, in a graph with a
-    gradient or (``grad=False``) without one, where oneDNN's products start at :data:`MLP_MIN_ROWS`
-    (below it the gradient-free loop's own code was faster: docs/benchmarks.md, session 34)."""
-    return MLP_MIN_ROWS_ONEDNN if _onednn and grad else MLP_MIN_ROWS
+    gradient or (``grad=False``) without one; without one it skips the batches above
+    :data:`OWN_MAX_ROWS` and below :data:`MLP_MIN_ROWS`."""
+    if not (_onednn and dtype == torch.float32):
+        return MLP_MIN_ROWS
+    return MLP_MIN_ROWS_ONEDNN if grad else MLP_MIN_ROWS_NO_GRAD
+
+
+def _op_rows(n: int, grad: bool, dtype: torch.dtype) -> bool:
+    return n >= mlp_min_rows(grad, dtype) and (grad or not OWN_MAX_ROWS < n < MLP_MIN_ROWS)
 
 
 def fused_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
@@ -399,12 +412,12 @@ def fused_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
     graph that ``torch.compile`` traces (not an export) with a gradient to its parameters or, with
     oneDNN's products (float32), without one (the gradient-free loops, whose SIMD code beat the op's
     BLAS products but not oneDNN's: docs/benchmarks.md, sessions 28 and 34), on the CPU, in float32/64,
-    with at least :func:`mlp_min_rows` rows, the library built or being built. Eager calls keep
+    for the batches :func:`mlp_min_rows` gives, the library built or being built. Eager calls keep
     torch's modules: the op gains only against inductor's code."""
     grad = torch.is_grad_enabled() and any(p.requires_grad for p in (x, *params))
     return (torch.compiler.is_compiling() and not torch.compiler.is_exporting() and x.dim() == 2
             and (grad or (_onednn and x.dtype == torch.float32))
-            and x.shape[0] >= mlp_min_rows(grad)
+            and _op_rows(x.shape[0], grad, x.dtype)
             and all(p.dtype == x.dtype for p in params)
             and _usable((x, *params), graph=grad))
 

@@ -14,12 +14,15 @@
 // two commands, each a row per vehicle with its own row stride ``rs`` (the kernel's own output
 // rows come back in without a copy); the output is one row of NS values per vehicle (and one for
 // the split state).
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <initializer_list>
 #include <optional>
 #include <string>
 #include <tuple>
+#include <type_traits>
 #include <vector>
 
 #include <ATen/Parallel.h>
@@ -618,6 +621,177 @@ at::Tensor product(const at::Tensor &a, const at::Tensor &b, const at::Tensor *b
   return bias ? at::addmm(*bias, a, b) : at::mm(a, b);
 }
 
+// Products of a few rows (a BPTT step of a few vehicles), written out, with ``onednn``: there a call of
+// BLAS or oneDNN costs more than its arithmetic, and a product that reads a weight matrix once, the
+// rows' sums in registers, in torch's threads (each thread's share of the matrix stays in its own
+// cache), runs several times faster (docs/benchmarks.md, session 36). Float32; 16 lanes (GCC vector
+// extensions, which -march=native maps to the CPU's registers); sums in the order of k within a
+// lane, so the values are the BLAS ones to rounding.
+namespace rows {
+constexpr int64_t MAX_ROWS = 16;
+typedef float V16 __attribute__((vector_size(64)));
+typedef float V8 __attribute__((vector_size(32)));
+typedef float V4 __attribute__((vector_size(16)));
+inline V16 load(const float *p) { V16 v; std::memcpy(&v, p, sizeof v); return v; }
+inline void store(float *p, const V16 &v) { std::memcpy(p, &v, sizeof v); }
+inline float hsum(const V16 &v) {  // a tree of adds, not 15 in a row
+  V8 a, b;
+  std::memcpy(&a, &v, sizeof a);
+  std::memcpy(&b, reinterpret_cast<const char *>(&v) + sizeof a, sizeof b);
+  const V8 s8 = a + b;
+  V4 c, d;
+  std::memcpy(&c, &s8, sizeof c);
+  std::memcpy(&d, reinterpret_cast<const char *>(&s8) + sizeof c, sizeof d);
+  const V4 s4 = c + d;
+  return (s4[0] + s4[2]) + (s4[1] + s4[3]);
+}
+
+// y[r, j] = b[j] + sum_i x[r, i] w[j, i] for j in [j0, j1): x [R, K], w [N, K], y [R, N]; two outputs
+// at a time where their 4R sums fit the registers (each load of a row then serves both)
+template <int R>
+void forward(const float *x, const float *w, const float *b, float *y, int64_t n, int64_t k, int64_t j0, int64_t j1) {
+  const int64_t k16 = k / 16 * 16;
+  int64_t j = j0;
+  if constexpr (R <= 8) {
+    for (; j + 2 <= j1; j += 2) {
+      const float *w0 = w + j * k, *w1 = w0 + k;
+      V16 a0[R] = {}, a1[R] = {};
+      for (int64_t i = 0; i < k16; i += 16) {
+        const V16 u0 = load(w0 + i), u1 = load(w1 + i);
+        for (int r = 0; r < R; r++) {
+          const V16 xv = load(x + r * k + i);
+          a0[r] += xv * u0;
+          a1[r] += xv * u1;
+        }
+      }
+      for (int r = 0; r < R; r++) {
+        float s0 = hsum(a0[r]), s1 = hsum(a1[r]);
+        for (int64_t i = k16; i < k; i++) {
+          s0 += x[r * k + i] * w0[i];
+          s1 += x[r * k + i] * w1[i];
+        }
+        y[r * n + j] = s0 + b[j];
+        y[r * n + j + 1] = s1 + b[j + 1];
+      }
+    }
+  }
+  for (; j < j1; j++) {
+    const float *wj = w + j * k;
+    V16 acc[R] = {};
+    for (int64_t i = 0; i < k16; i += 16) {
+      const V16 u = load(wj + i);
+      for (int r = 0; r < R; r++) acc[r] += load(x + r * k + i) * u;
+    }
+    for (int r = 0; r < R; r++) {
+      float s = hsum(acc[r]);
+      for (int64_t i = k16; i < k; i++) s += x[r * k + i] * wj[i];
+      y[r * n + j] = s + b[j];
+    }
+  }
+}
+
+// y[r, i] = sum_j g[r, j] w[j, i] for the columns i in [i0, i1) (i0 a multiple of 16): g [R, N], w [N, K], y [R, K]
+template <int R>
+void input_grad(const float *g, const float *w, float *y, int64_t n, int64_t k, int64_t i0, int64_t i1) {
+  int64_t i = i0;
+  for (; i + 16 <= i1; i += 16) {
+    V16 acc[R] = {};
+    for (int64_t j = 0; j < n; j++) {
+      const V16 u = load(w + j * k + i);
+      for (int r = 0; r < R; r++) acc[r] += g[r * n + j] * u;
+    }
+    for (int r = 0; r < R; r++) store(y + r * k + i, acc[r]);
+  }
+  for (; i < i1; i++)
+    for (int r = 0; r < R; r++) {
+      float s = 0.f;
+      for (int64_t j = 0; j < n; j++) s += g[r * n + j] * w[j * k + i];
+      y[r * k + i] = s;
+    }
+}
+
+// y[j, i] = sum_r g[r, j] h[r, i] for j in [j0, j1): g [R, N], h [R, K], y [N, K]; each row of y written once
+template <int R>
+void weight_grad(const float *g, const float *h, float *y, int64_t n, int64_t k, int64_t j0, int64_t j1) {
+  const int64_t k16 = k / 16 * 16;
+  for (int64_t j = j0; j < j1; j++) {
+    float c[R];
+    for (int r = 0; r < R; r++) c[r] = g[r * n + j];
+    float *yj = y + j * k;
+    for (int64_t i = 0; i < k16; i += 16) {
+      V16 acc = c[0] * load(h + i);
+      for (int r = 1; r < R; r++) acc += c[r] * load(h + r * k + i);
+      store(yj + i, acc);
+    }
+    for (int64_t i = k16; i < k; i++) {
+      float s = c[0] * h[i];
+      for (int r = 1; r < R; r++) s += c[r] * h[r * k + i];
+      yj[i] = s;
+    }
+  }
+}
+
+// f(std::integral_constant<int, rows>) for rows in [1, R]
+template <int R, class F>
+void dispatch(int64_t rows, F &&f) {
+  if (rows == R) f(std::integral_constant<int, R>{});
+  else if constexpr (R > 1) dispatch<R - 1>(rows, f);
+}
+// torch's thread pool splits a loop of ``per_unit`` multiply-adds per unit in shares of about 2^15 at least
+inline int64_t grain(int64_t per_unit) { return std::max<int64_t>(1, (int64_t(1) << 15) / std::max<int64_t>(1, per_unit)); }
+
+inline bool applies(bool own, const at::Tensor &a, int64_t rows) {
+  return own && a.scalar_type() == at::kFloat && rows >= 1 && rows <= MAX_ROWS;
+}
+
+// x [R, K] times w [N, K] transposed, plus b [N]; above 8 rows in two blocks one after the other on a
+// thread's outputs (its share of w then read from its cache the second time)
+at::Tensor linear(const at::Tensor &x_, const at::Tensor &w_, const at::Tensor &b_) {
+  const at::Tensor x = x_.contiguous(), w = w_.contiguous(), b = b_.contiguous();
+  const int64_t R = x.size(0), K = x.size(1), N = w.size(0);
+  at::Tensor y = at::empty({R, N}, x.options());
+  const float *xp = x.data_ptr<float>(), *wp = w.data_ptr<float>(), *bp = b.data_ptr<float>();
+  float *yp = y.data_ptr<float>();
+  const int64_t r1 = R > 8 ? (R + 1) / 2 : R, r2 = R - r1;
+  at::parallel_for(0, N, grain(R * K), [&](int64_t j0, int64_t j1) {
+    dispatch<8>(r1, [&](auto r) { forward<decltype(r)::value>(xp, wp, bp, yp, N, K, j0, j1); });
+    if (r2) dispatch<8>(r2, [&](auto r) { forward<decltype(r)::value>(xp + r1 * K, wp, bp, yp + r1 * N, N, K, j0, j1); });
+  });
+  return y;
+}
+
+// g [R, N] times w [N, K]
+at::Tensor grad_input(const at::Tensor &g_, const at::Tensor &w_) {
+  const at::Tensor g = g_.contiguous(), w = w_.contiguous();
+  const int64_t R = g.size(0), N = w.size(0), K = w.size(1);
+  at::Tensor y = at::empty({R, K}, g.options());
+  const float *gp = g.data_ptr<float>(), *wp = w.data_ptr<float>();
+  float *yp = y.data_ptr<float>();
+  const int64_t blocks = (K + 15) / 16;     // in blocks of 16 columns, the last one partial
+  dispatch<MAX_ROWS>(R, [&](auto r) {
+    at::parallel_for(0, blocks, grain(R * N * 16), [&](int64_t a, int64_t b) {
+      input_grad<decltype(r)::value>(gp, wp, yp, N, K, a * 16, std::min(b * 16, K));
+    });
+  });
+  return y;
+}
+
+// g [R, N] transposed times h [R, K]: the weight gradient [N, K]
+at::Tensor grad_weight(const at::Tensor &g_, const at::Tensor &h_) {
+  const at::Tensor g = g_.contiguous(), h = h_.contiguous();
+  const int64_t R = g.size(0), N = g.size(1), K = h.size(1);
+  at::Tensor y = at::empty({N, K}, g.options());
+  const float *gp = g.data_ptr<float>(), *hp = h.data_ptr<float>();
+  float *yp = y.data_ptr<float>();
+  dispatch<MAX_ROWS>(R, [&](auto r) {
+    at::parallel_for(0, N, grain(R * K), [&](int64_t j0, int64_t j1) {
+      weight_grad<decltype(r)::value>(gp, hp, yp, N, K, j0, j1);
+    });
+  });
+  return y;
+}
+}  // namespace rows
+
 // ``x`` [N, D], ``weights[k]`` [D_k+1, D_k], ``biases[k]`` [D_k+1]: returns the output and then the
 // hidden layers' activations (what the backward needs), the values of nn.Linear and nn.ReLU (to
 // rounding with ``onednn``).
@@ -626,14 +800,18 @@ std::vector<at::Tensor> mlp_relu(const at::Tensor &x, at::TensorList weights, at
               "quadtorch::mlp_relu: weights and biases: one of each per layer, at least one layer; got ",
               weights.size(), " weights and ", biases.size(), " biases");
   const size_t last = weights.size() - 1;
+  const bool few = rows::applies(onednn, x, x.size(0));
+  auto layer = [&](const at::Tensor &h, size_t k) {
+    return few ? rows::linear(h, weights[k], biases[k]) : product(h, weights[k].t(), &biases[k], onednn);
+  };
   std::vector<at::Tensor> out(weights.size());
   at::Tensor h = x;
   for (size_t k = 0; k < last; k++) {
-    h = product(h, weights[k].t(), &biases[k], onednn);
+    h = layer(h, k);
     h.relu_();
     out[k + 1] = h;
   }
-  out[0] = product(h, weights[last].t(), &biases[last], onednn);
+  out[0] = layer(h, last);
   return out;
 }
 
@@ -645,13 +823,14 @@ std::vector<at::Tensor> mlp_relu_backward(const at::Tensor &grad, const at::Tens
   TORCH_CHECK(layers >= 1 && hidden.size() == layers - 1,
               "quadtorch::mlp_relu_backward: hidden: one activation per hidden layer (", layers - 1, "), got ",
               hidden.size());
+  const bool few = rows::applies(onednn, grad, grad.size(0));
   std::vector<at::Tensor> out(1 + 2 * layers);
   at::Tensor g = grad;
   for (size_t k = layers; k-- > 0;) {
     const at::Tensor &in = k == 0 ? x : hidden[k - 1];
-    out[1 + k] = product(g.t(), in, nullptr, onednn);
+    out[1 + k] = few ? rows::grad_weight(g, in) : product(g.t(), in, nullptr, onednn);
     out[1 + layers + k] = g.sum(0);
-    g = product(g, weights[k], nullptr, onednn);
+    g = few ? rows::grad_input(g, weights[k]) : product(g, weights[k], nullptr, onednn);
     if (k > 0) g = at::threshold_backward(g, hidden[k - 1], 0);
   }
   out[0] = g;
@@ -692,5 +871,7 @@ TORCH_LIBRARY_IMPL(quadtorch, CPU, m) {
 }
 
 extern "C" {
-int quadtorch_layout(int which) { return which == 0 ? int(NV) : which == 1 ? int(NC) : which == 2 ? int(NS) : int(NG); }
+int quadtorch_layout(int which) {
+  return which == 0 ? int(NV) : which == 1 ? int(NC) : which == 2 ? int(NS) : which == 3 ? int(NG) : int(rows::MAX_ROWS);
+}
 }
