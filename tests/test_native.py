@@ -514,6 +514,20 @@ def test_onednn_products_without_torchs_entry_warn_and_stay_blas(products, monke
     assert not native.onednn_products()
 
 
+def _both_products(p, x, w, products):
+    """The op's output and gradients (of ``(out * w).sum()``) with BLAS's and with oneDNN's products, by
+    choice, and those of torch's layers."""
+    weights, biases = _layers(p)
+    params = [x, *weights, *biases]
+    results = {}
+    for choice in ("blas", "onednn"):
+        products(choice)
+        out = native.mlp_relu(x, weights, biases)
+        results[choice] = (out, *torch.autograd.grad((out * w).sum(), params))
+    want = p.net(x)
+    return results, (want, *torch.autograd.grad((want * w).sum(), params))
+
+
 def test_onednn_products_of_a_wide_layer_are_onednns_and_agree_with_torchs_layers(products):
     """The paper's 512x512 layer at 64 rows (products above the op's 2^20 multiply-adds, where it
     takes oneDNN's): the values and every gradient of nn.Linear and nn.ReLU to float rounding, and not
@@ -524,18 +538,9 @@ def test_onednn_products_of_a_wide_layer_are_onednns_and_agree_with_torchs_layer
 
     torch.manual_seed(0)
     p = MLPPolicy(27, [512, 512], torch.tensor([9.81, 0.0, 0.0, 0.0]))
-    weights, biases = _layers(p)
-    x = torch.randn(64, 27, requires_grad=True)
-    w = torch.randn(64, 4)
-    results = {}
-    for choice in ("blas", "onednn"):
-        products(choice)
-        out = native.mlp_relu(x, weights, biases)
-        results[choice] = (out, *torch.autograd.grad((out * w).sum(), [x, *weights, *biases]))
-    want = p.net(x)
-    torch.testing.assert_close(results["blas"][0], want, rtol=0, atol=0)
-    g_want = torch.autograd.grad((want * w).sum(), [x, *weights, *biases])
-    for a, b in zip(results["onednn"], (want, *g_want)):
+    results, want = _both_products(p, torch.randn(64, 27, requires_grad=True), torch.randn(64, 4), products)
+    torch.testing.assert_close(results["blas"][0], want[0], rtol=0, atol=0)
+    for a, b in zip(results["onednn"], want):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     assert not all(torch.equal(a, b) for a, b in zip(results["onednn"], results["blas"]))
 
@@ -553,19 +558,10 @@ def test_the_ops_own_products_of_a_few_rows_agree_with_torchs_layers(products):
     p = MLPPolicy(27, [64, 37], torch.tensor([9.81, 0.0, 0.0, 0.0]))
     with torch.no_grad():
         p.head.weight.normal_()
-    weights, biases = _layers(p)
     for rows in range(1, native.OWN_MAX_ROWS + 2):
-        x = torch.randn(rows, 27, requires_grad=True)
-        w = torch.randn(rows, 4)
-        results = {}
-        for choice in ("blas", "onednn"):
-            products(choice)
-            out = native.mlp_relu(x, weights, biases)
-            results[choice] = (out, *torch.autograd.grad((out * w).sum(), [x, *weights, *biases]))
-        want = p.net(x)
-        g_want = torch.autograd.grad((want * w).sum(), [x, *weights, *biases])
+        results, want = _both_products(p, torch.randn(rows, 27, requires_grad=True), torch.randn(rows, 4), products)
         for name, a, b in zip(["output", "x"] + [f"weight {k}" for k in range(3)] + [f"bias {k}" for k in range(3)],
-                              results["onednn"], (want, *g_want)):
+                              results["onednn"], want):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5, msg=lambda m: f"{rows} rows, {name}: {m}")
         if rows <= native.OWN_MAX_ROWS:
             assert not torch.equal(results["onednn"][3], results["blas"][3]), rows     # the 64x37 layer's
