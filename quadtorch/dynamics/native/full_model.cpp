@@ -710,22 +710,22 @@ void input_grad(const float *g, const float *w, float *y, int64_t n, int64_t k, 
     }
 }
 
-// y[j, i] = sum_r g[r, j] h[r, i] for j in [j0, j1): g [R, N], h [R, K], y [N, K]; each row of y written
-// once (one sum in a register at a time: the rows need no unrolling, so no copy per row count)
-void weight_grad(const float *g, const float *h, float *y, int64_t rows, int64_t n, int64_t k, int64_t j0, int64_t j1) {
+// y[j, i] = sum_r g[r, j] h[r, i] for j in [j0, j1): g [R, N], h [R, K], y [N, K]; each row of y written once
+template <int R>
+void weight_grad(const float *g, const float *h, float *y, int64_t n, int64_t k, int64_t j0, int64_t j1) {
   const int64_t k16 = k / 16 * 16;
-  float c[MAX_ROWS];
   for (int64_t j = j0; j < j1; j++) {
-    for (int64_t r = 0; r < rows; r++) c[r] = g[r * n + j];
+    float c[R];
+    for (int r = 0; r < R; r++) c[r] = g[r * n + j];
     float *yj = y + j * k;
     for (int64_t i = 0; i < k16; i += 16) {
       V16 acc = c[0] * load(h + i);
-      for (int64_t r = 1; r < rows; r++) acc += c[r] * load(h + r * k + i);
+      for (int r = 1; r < R; r++) acc += c[r] * load(h + r * k + i);
       store(yj + i, acc);
     }
     for (int64_t i = k16; i < k; i++) {
       float s = c[0] * h[i];
-      for (int64_t r = 1; r < rows; r++) s += c[r] * h[r * k + i];
+      for (int r = 1; r < R; r++) s += c[r] * h[r * k + i];
       yj[i] = s;
     }
   }
@@ -760,7 +760,7 @@ at::Tensor linear(const at::Tensor &x_, const at::Tensor &w_, const at::Tensor &
   return y;
 }
 
-// g [R, N] times w [N, K]; above 8 rows in two blocks, as ``linear``
+// g [R, N] times w [N, K]
 at::Tensor grad_input(const at::Tensor &g_, const at::Tensor &w_) {
   const at::Tensor g = g_.contiguous(), w = w_.contiguous();
   const int64_t R = g.size(0), N = w.size(0), K = w.size(1);
@@ -768,11 +768,10 @@ at::Tensor grad_input(const at::Tensor &g_, const at::Tensor &w_) {
   const float *gp = g.data_ptr<float>(), *wp = w.data_ptr<float>();
   float *yp = y.data_ptr<float>();
   const int64_t blocks = (K + 15) / 16;     // in blocks of 16 columns, the last one partial
-  const int64_t r1 = R > 8 ? (R + 1) / 2 : R, r2 = R - r1;
-  at::parallel_for(0, blocks, grain(R * N * 16), [&](int64_t a, int64_t b) {
-    const int64_t i0 = a * 16, i1 = std::min(b * 16, K);
-    dispatch<8>(r1, [&](auto r) { input_grad<decltype(r)::value>(gp, wp, yp, N, K, i0, i1); });
-    if (r2) dispatch<8>(r2, [&](auto r) { input_grad<decltype(r)::value>(gp + r1 * N, wp, yp + r1 * K, N, K, i0, i1); });
+  dispatch<MAX_ROWS>(R, [&](auto r) {
+    at::parallel_for(0, blocks, grain(R * N * 16), [&](int64_t a, int64_t b) {
+      input_grad<decltype(r)::value>(gp, wp, yp, N, K, a * 16, std::min(b * 16, K));
+    });
   });
   return y;
 }
@@ -784,7 +783,11 @@ at::Tensor grad_weight(const at::Tensor &g_, const at::Tensor &h_) {
   at::Tensor y = at::empty({N, K}, g.options());
   const float *gp = g.data_ptr<float>(), *hp = h.data_ptr<float>();
   float *yp = y.data_ptr<float>();
-  at::parallel_for(0, N, grain(R * K), [&](int64_t j0, int64_t j1) { weight_grad(gp, hp, yp, R, N, K, j0, j1); });
+  dispatch<MAX_ROWS>(R, [&](auto r) {
+    at::parallel_for(0, N, grain(R * K), [&](int64_t j0, int64_t j1) {
+      weight_grad<decltype(r)::value>(gp, hp, yp, N, K, j0, j1);
+    });
+  });
   return y;
 }
 }  // namespace rows
