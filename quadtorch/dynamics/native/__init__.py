@@ -395,9 +395,9 @@ OWN_MAX_ROWS = 16
 
 
 def mlp_min_rows(grad: bool = True, dtype: torch.dtype = torch.float32) -> int:
-    """The batch from which :func:`fused_mlp` runs the op, for the products in use, in a graph with a
-    gradient or (``grad=False``) without one; without one it skips the batches above
-    :data:`OWN_MAX_ROWS` and below :data:`MLP_MIN_ROWS`."""
+    """The batch from which :func:`fused_mlp` runs the op, for the products in use and ``dtype``, in a
+    graph with a gradient or (``grad=False``) without one (where it also skips the batches above
+    :data:`OWN_MAX_ROWS` and below :data:`MLP_MIN_ROWS`)."""
     if not (_onednn and dtype == torch.float32):
         return MLP_MIN_ROWS
     return MLP_MIN_ROWS_ONEDNN if grad else MLP_MIN_ROWS_NO_GRAD

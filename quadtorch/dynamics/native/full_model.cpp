@@ -624,7 +624,7 @@ at::Tensor product(const at::Tensor &a, const at::Tensor &b, const at::Tensor *b
 // Products of a few rows (a BPTT step of a few vehicles), written out, with ``onednn``: there a call of
 // BLAS or oneDNN costs more than its arithmetic, and a product that reads a weight matrix once, the
 // rows' sums in registers, in torch's threads (each thread's share of the matrix stays in its own
-// cache), runs several times faster (docs/benchmarks.md, session 36). Float32; 16 lanes (GCC vector
+// cache), runs faster (docs/benchmarks.md, session 36). Float32; 16 lanes (GCC vector
 // extensions, which -march=native maps to the CPU's registers); sums in the order of k within a
 // lane, so the values are the BLAS ones to rounding.
 namespace rows {
