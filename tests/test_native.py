@@ -546,8 +546,8 @@ def test_onednn_products_of_a_wide_layer_are_onednns_and_agree_with_torchs_layer
 
 
 def test_the_ops_own_products_of_a_few_rows_agree_with_torchs_layers(products):
-    """With ``products=onednn`` (float32) the op multiplies batches of at most ``OWN_MAX_ROWS`` rows
-    with the library's own products: at every such batch, and just above it (oneDNN's or BLAS's again),
+    """With ``products=onednn`` (float32, AVX-512) the op multiplies batches of at most ``OWN_MAX_ROWS``
+    rows with the library's own products: at every such batch, and just above it (oneDNN's or BLAS's again),
     the values and every gradient of nn.Linear and nn.ReLU to float rounding, with widths that are and
     are not multiples of the products' 16 lanes; not BLAS's bit for bit (so its own products ran)."""
     if not native.onednn_available():
@@ -563,14 +563,15 @@ def test_the_ops_own_products_of_a_few_rows_agree_with_torchs_layers(products):
         for name, a, b in zip(["output", "x"] + [f"weight {k}" for k in range(3)] + [f"bias {k}" for k in range(3)],
                               results["onednn"], want):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5, msg=lambda m: f"{rows} rows, {name}: {m}")
-        if rows <= native.OWN_MAX_ROWS:
+        if rows <= native.OWN_MAX_ROWS and native.few_rows_products():     # a CPU with AVX-512
             assert not torch.equal(results["onednn"][3], results["blas"][3]), rows     # the 64x37 layer's
 
 
-def test_compiled_graphs_run_the_mlp_op_for_the_batches_its_products_gain_at(products):
-    """Where :func:`native.fused_mlp` takes the op: with oneDNN's (and the library's own) products in
-    float32 from 2 rows with a gradient, and without one from 4 to ``OWN_MAX_ROWS`` rows and from
-    ``MLP_MIN_ROWS`` on; in float64, or with BLAS's products, from ``MLP_MIN_ROWS`` with a gradient only."""
+def test_compiled_graphs_run_the_mlp_op_for_the_batches_its_products_gain_at(products, monkeypatch):
+    """Where :func:`native.fused_mlp` takes the op: with oneDNN's (and on a CPU with AVX-512 the
+    library's own) products in float32 from 2 rows with a gradient, and without one from 4 to
+    ``OWN_MAX_ROWS`` rows and from ``MLP_MIN_ROWS`` on; without AVX-512 from 8 and from
+    ``MLP_MIN_ROWS``; in float64, or with BLAS's products, from ``MLP_MIN_ROWS`` with a gradient only."""
     if not native.prepare():
         pytest.skip("no C++ compiler builds the native kernels here")
     from unittest import mock
@@ -581,13 +582,17 @@ def test_compiled_graphs_run_the_mlp_op_for_the_batches_its_products_gain_at(pro
         with torch.set_grad_enabled(grad), mock.patch.object(torch.compiler, "is_compiling", lambda: True):
             return native.fused_mlp(x, params)
 
-    rows = [1, 2, 3, 4, 16, 17, 31, 32, 100]
+    rows = [1, 2, 3, 4, 8, 16, 17, 31, 32, 100]
     if native.onednn_available():
         products("onednn")
-        assert [n for n in rows if fused(n, True)] == [2, 3, 4, 16, 17, 31, 32, 100]
-        assert [n for n in rows if fused(n, False)] == [4, 16, 32, 100]
-        assert [n for n in rows if fused(n, True, torch.float64)] == [32, 100]
+        for few, with_grad, without in ((True, rows[1:], [4, 8, 16, 32, 100]), (False, rows[4:], [32, 100])):
+            monkeypatch.setattr(native, "_few_rows", few)
+            assert native.few_rows_products() == few
+            assert [n for n in rows if fused(n, True)] == with_grad, few
+            assert [n for n in rows if fused(n, False)] == without, few
+            assert [n for n in rows if fused(n, True, torch.float64)] == [32, 100]
     products("blas")
+    assert not native.few_rows_products()
     assert [n for n in rows if fused(n, True)] == [32, 100]
     assert not any(fused(n, False) for n in rows)
 

@@ -183,7 +183,7 @@ def _build() -> Path:
 
 
 def _library(required: bool = False):
-    global _lib, _ready, _error, _traceable
+    global _lib, _ready, _error, _traceable, _few_rows
     with _lock:
         if _lib is None:
             try:
@@ -194,6 +194,7 @@ def _library(required: bool = False):
                     raise RuntimeError("full_model.cpp and its Python binding disagree on the parameter layout "
                                        "or on OWN_MAX_ROWS")
                 torch.ops.load_library(str(path))      # registers the op's CPU kernel
+                _few_rows = bool(lib.quadtorch_layout(5))     # what the build targets decides, if the flags erred
                 _lib, _ready, _traceable = lib, True, True
             except Exception as err:       # whatever stops the build or the load: the torch code runs
                 _lib, _error, _traceable = False, str(err), False
@@ -382,25 +383,39 @@ def step_draws(plan: list[tuple[bool, tuple[int, ...]]], steps: int, generator: 
 
 
 # the batch from which a compiled step runs the policy as mlp_relu: below it the op's fixed cost per
-# call exceeds what it saves (docs/benchmarks.md, "Levers measured in session 28"). With oneDNN's
-# products (float32) the op multiplies at most OWN_MAX_ROWS rows with the library's own products
-# (full_model.cpp, ``rows``), faster than BLAS's and oneDNN's calls there, and runs from
-# MLP_MIN_ROWS_ONEDNN rows with a gradient, and without one (the one-call rollout, whose loop's own
-# code is faster at fewer rows and between the two ranges) from MLP_MIN_ROWS_NO_GRAD up to
-# OWN_MAX_ROWS and again from MLP_MIN_ROWS (docs/benchmarks.md, sessions 34 and 36).
+# call exceeds what it saves (docs/benchmarks.md, "Levers measured in session 28"); with oneDNN's
+# products, which gain most over MKL's at a few rows, from fewer (session 34). On CPUs with AVX-512
+# the op multiplies at most OWN_MAX_ROWS rows with the library's own products (full_model.cpp,
+# ``rows``), faster than BLAS's and oneDNN's calls there, and runs from MLP_MIN_ROWS_FEW rows with a
+# gradient, and without one (the one-call rollout, whose loop's own code is faster at fewer rows and
+# between the two ranges) from MLP_MIN_ROWS_FEW_NO_GRAD up to OWN_MAX_ROWS and again from
+# MLP_MIN_ROWS (session 36).
 MLP_MIN_ROWS = 32
-MLP_MIN_ROWS_ONEDNN = 2
-MLP_MIN_ROWS_NO_GRAD = 4
+MLP_MIN_ROWS_ONEDNN = 8
+MLP_MIN_ROWS_FEW = 2
+MLP_MIN_ROWS_FEW_NO_GRAD = 4
 OWN_MAX_ROWS = 16
+# the library's own products need AVX-512's 32 wide registers: with narrower ones their 16-lane sums
+# spill and run slower than BLAS's (docs/benchmarks.md, session 36); -march=native targets what the
+# CPU reports, and the loaded library's own answer replaces this guess (``_library``)
+_few_rows = "avx512f" in _cpuinfo_line("flags").split()
+
+
+def few_rows_products() -> bool:
+    """Whether the op multiplies batches of at most :data:`OWN_MAX_ROWS` rows with the library's own
+    products: with oneDNN's products chosen (:func:`use_products`), on a CPU with AVX-512, in float32."""
+    return _onednn and _few_rows
 
 
 def mlp_min_rows(grad: bool = True, dtype: torch.dtype = torch.float32) -> int:
     """The batch from which :func:`fused_mlp` runs the op, for the products in use and ``dtype``, in a
-    graph with a gradient or (``grad=False``) without one (where it also skips the batches above
-    :data:`OWN_MAX_ROWS` and below :data:`MLP_MIN_ROWS`)."""
+    graph with a gradient or (``grad=False``) without one (where, with the library's own products, it
+    also skips the batches above :data:`OWN_MAX_ROWS` and below :data:`MLP_MIN_ROWS`)."""
     if not (_onednn and dtype == torch.float32):
         return MLP_MIN_ROWS
-    return MLP_MIN_ROWS_ONEDNN if grad else MLP_MIN_ROWS_NO_GRAD
+    if not _few_rows:
+        return MLP_MIN_ROWS_ONEDNN if grad else MLP_MIN_ROWS
+    return MLP_MIN_ROWS_FEW if grad else MLP_MIN_ROWS_FEW_NO_GRAD
 
 
 def _op_rows(n: int, grad: bool, dtype: torch.dtype) -> bool:

@@ -629,6 +629,11 @@ at::Tensor product(const at::Tensor &a, const at::Tensor &b, const at::Tensor *b
 // lane, so the values are the BLAS ones to rounding.
 namespace rows {
 constexpr int64_t MAX_ROWS = 16;
+#if defined(__AVX512F__)
+constexpr bool AVAILABLE = true;
+#else
+constexpr bool AVAILABLE = false;  // narrower registers: the 16-lane sums spill, slower than BLAS (session 36)
+#endif
 typedef float V16 __attribute__((vector_size(64)));
 typedef float V8 __attribute__((vector_size(32)));
 typedef float V4 __attribute__((vector_size(16)));
@@ -741,7 +746,7 @@ void dispatch(int64_t rows, F &&f) {
 inline int64_t grain(int64_t per_unit) { return std::max<int64_t>(1, (int64_t(1) << 15) / std::max<int64_t>(1, per_unit)); }
 
 inline bool applies(bool own, const at::Tensor &a, int64_t rows) {
-  return own && a.scalar_type() == at::kFloat && rows >= 1 && rows <= MAX_ROWS;
+  return AVAILABLE && own && a.scalar_type() == at::kFloat && rows >= 1 && rows <= MAX_ROWS;
 }
 
 // x [R, K] times w [N, K] transposed, plus b [N]; above 8 rows in two blocks one after the other on a
@@ -872,6 +877,11 @@ TORCH_LIBRARY_IMPL(quadtorch, CPU, m) {
 
 extern "C" {
 int quadtorch_layout(int which) {
-  return which == 0 ? int(NV) : which == 1 ? int(NC) : which == 2 ? int(NS) : which == 3 ? int(NG) : int(rows::MAX_ROWS);
+  return which == 0   ? int(NV)
+         : which == 1 ? int(NC)
+         : which == 2 ? int(NS)
+         : which == 3 ? int(NG)
+         : which == 4 ? int(rows::MAX_ROWS)
+                      : int(rows::AVAILABLE);
 }
 }
