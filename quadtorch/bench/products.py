@@ -8,7 +8,7 @@ rollout, runs the policy's ReLU layers as: :func:`quadtorch.dynamics.native.fuse
 configuration's ``products`` key, in turns in one process (``torch.utils.benchmark``, medians), and
 prints the steps per second of one policy step per row and the ``onednn`` choice's speed over BLAS's
 (``onednn`` multiplies batches of at most ``native.OWN_MAX_ROWS`` rows with the library's own
-products). ``auto``
+products on CPUs with AVX-512: ``native.few_rows_products``). ``auto``
 takes oneDNN on x86 CPUs that are not Intel's (:func:`quadtorch.dynamics.native.use_products`); where
 this table says otherwise on a machine, set ``products`` by hand.
 """
@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         native.use_products(before)
     print(f"products=auto here: {native.resolved_products('auto')}; "
           f"{torch.get_num_threads()} threads, torch {torch.__version__}\n")
-    print(f"(onednn: oneDNN's products, and for at most {native.OWN_MAX_ROWS} rows the library's own)\n")
+    print(f"(onednn: oneDNN's products, and on CPUs with AVX-512 for at most {native.OWN_MAX_ROWS} rows "
+          f"the library's own)\n")
     print("| rows | pass | BLAS steps/s | onednn steps/s | onednn / BLAS |")
     print("|---|---|---|---|---|")
     for r in results:

@@ -652,7 +652,7 @@ inline float hsum(const V16 &v) {  // a tree of adds, not 15 in a row
 }
 
 // y[r, j] = b[j] + sum_i x[r, i] w[j, i] for j in [j0, j1): x [R, K], w [N, K], y [R, N]; two outputs
-// at a time where their 4R sums fit the registers (each load of a row then serves both)
+// at a time where their 2R sums fit the registers (each load of a row then serves both)
 template <int R>
 void forward(const float *x, const float *w, const float *b, float *y, int64_t n, int64_t k, int64_t j0, int64_t j1) {
   const int64_t k16 = k / 16 * 16;
