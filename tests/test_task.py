@@ -797,18 +797,30 @@ def test_compiled_rollout_of_a_large_batch_runs_the_policy_op_with_onednn_only(c
 def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypatch):
     """A one-call loop (rollout or BPTT window) of at most two environments on the CPU is compiled
     with every kernel on one thread (its own torch.compile, keyed by the batch size); larger batches
-    and other devices keep inductor's threading, one compile for every size."""
+    and other devices keep inductor's threading, one compile for every size. A window's backward
+    loop on the CPU has inductor's C++ wrapper and, at one or two environments, every product of the
+    layers' widths decomposed (the weight gradients' outer products); elsewhere inductor's own."""
     from quadtorch.tasks import runner
     assert runner._loop_options(torch.device("cpu"), rows=2)["cpp.min_chunk_size"] == runner._CPU_SERIAL_CHUNK
     for device, rows in ((torch.device("cpu"), 3), (torch.device("cpu"), None), (torch.device("cuda"), 1)):
         assert "cpp.min_chunk_size" not in runner._loop_options(device, rows=rows)
+    wide = runner._CPU_WINDOW_BACKWARD_PRODUCT_ROWS
+    assert runner._backward_options(torch.device("cpu"), 2) == (
+        {"cpp_wrapper": True, "post_grad_fusion_options": {"decompose_mm_pass": {
+            "cpu_max_first_dimension_decomposition": wide}}}, wide)
+    assert runner._backward_options(torch.device("cpu"), None) == ({"cpp_wrapper": True}, None)
+    assert runner._backward_options(torch.device("cuda"), 1) == ({}, None)
     seen = []
 
     class Compiled(Exception):
         pass
 
-    def spy(fn, dynamic, options):                 # keeps the options; the loop does not run
+    def spy(fn, dynamic, options, backward=None, product_rows=None):    # keeps the options; the loop does not run
         seen.append((fn.__name__, options.get("cpp.min_chunk_size")))
+        if fn.__name__ == "_window_loop":
+            assert backward["cpp_wrapper"] and product_rows == (wide if options.get("cpp.min_chunk_size") else None)
+        else:
+            assert backward is None
 
         def stop(*args):
             raise Compiled
@@ -833,9 +845,9 @@ def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypat
     assert sorted(env.stepper._blocks, key=str) == [1, 2, None]
 
 
-def _window_case(compile: bool, grad: str = "simple"):
+def _window_case(compile: bool, grad: str = "simple", envs: int = 4):
     torch.manual_seed(0)
-    env = make_task(num_envs=4, grad=grad, randomize=True, seed=2, compile=compile)
+    env = make_task(num_envs=envs, grad=grad, randomize=True, seed=2, compile=compile)
     env.episode_steps = 5                     # resets inside the window: the return stops at each episode's end
     policy = MLPPolicy(env.obs_dim, [16], env.u_hover)
     stepper, task = env.stepper, env.task
@@ -874,14 +886,17 @@ def test_window_loop_gives_the_returns_and_gradients_of_single_steps(grad):
     assert any(b.abs().sum() > 0 for b in want_grads)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("grad", ["simple", "full"])
-def test_compiled_window_agrees_with_single_steps(grad):
+@pytest.mark.parametrize("grad, envs", [("simple", 1), pytest.param("full", 1, marks=pytest.mark.slow),
+                                        pytest.param("simple", 4, marks=pytest.mark.slow),
+                                        pytest.param("full", 4, marks=pytest.mark.slow)])
+def test_compiled_window_agrees_with_single_steps(grad, envs):
     """Compiled (inductor), the window's returns and gradients are those of
     single steps to rounding; with ``full`` through the C++ kernel's backward, whose gradients the
-    loop's backward carries from step to step."""
-    eager, policy, stepper, start, cost = _window_case(compile=False, grad=grad)
-    compiled, _, cstepper, cstart, _ = _window_case(compile=True, grad=grad)
+    loop's backward carries from step to step. At one environment the backward loop's products,
+    the weight gradients' outer products among them, are inductor's decomposed ones, in its C++
+    wrapper (runner._backward_options)."""
+    eager, policy, stepper, start, cost = _window_case(compile=False, grad=grad, envs=envs)
+    compiled, _, cstepper, cstart, _ = _window_case(compile=True, grad=grad, envs=envs)
     _, want = stepper.window(start, 8, eager.generator, policy, grad, cost)
     _, got = cstepper.window(cstart, 8, compiled.generator, policy, grad, cost)
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)

@@ -17,6 +17,7 @@ runs the loop decides the rest:
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 from typing import Any, Callable, NamedTuple
 
@@ -173,6 +174,73 @@ def _loop_options(device: torch.device, grad: str | None = None, rows: int | Non
         "decompose_mm_pass": {"cpu_max_first_dimension_decomposition": _CPU_SMALL_PRODUCT_ROWS}}}
 
 
+# the one-call window's backward loop on the CPU: with inductor's C++ wrapper. Its Python wrapper
+# spends most of a small batch's step allocating the loop's buffers and calling its kernels one by
+# one; the forward loop (torch's while_loop keeping every step's carry) has no C++ wrapper yet in
+# torch 2.13 (docs/benchmarks.md, "Levers measured in session 37")
+_CPU_WINDOW_BACKWARD_OPTIONS = {"cpp_wrapper": True}
+# the one-call window's backward loop of at most _CPU_SERIAL_ROWS environments: every matrix product
+# of at most this many rows becomes inductor's fused multiply-and-sum loop, the weight gradients'
+# outer products included (their rows are the layers' widths), which inductor then adds to the
+# loop's running sums in the same kernel instead of a BLAS call and a copy of each sum per step
+_CPU_WINDOW_BACKWARD_PRODUCT_ROWS = 2048
+
+
+def _backward_options(device: torch.device, rows: int | None) -> tuple[dict, int | None]:
+    """Inductor options of a one-call window's backward graph on ``device`` for batches of ``rows``
+    environments (``None``: any), on top of the loop's own (:func:`_loop_options`), and the rows up to
+    which its matrix products are decomposed (``None``: as the loop's)."""
+    if device.type != "cpu":
+        return {}, None
+    if rows is None or rows > _CPU_SERIAL_ROWS:
+        return dict(_CPU_WINDOW_BACKWARD_OPTIONS), None
+    product_rows = _CPU_WINDOW_BACKWARD_PRODUCT_ROWS
+    # the threshold in the options is what the compile cache's key sees (as in _loop_options)
+    return {**_CPU_WINDOW_BACKWARD_OPTIONS, "post_grad_fusion_options": {"decompose_mm_pass": {
+        "cpu_max_first_dimension_decomposition": product_rows}}}, product_rows
+
+
+@contextlib.contextmanager
+def _product_rows(rows: int | None):
+    """While a graph compiles: torch 2.13's product decomposition with its threshold of rows at
+    ``rows`` (it reads it from its module, not from the options); ``None``: as it is."""
+    try:
+        from torch._inductor.fx_passes import decompose_mem_bound_mm as module
+    except ImportError:
+        module = None
+    if rows is None or not hasattr(module, "cpu_max_first_dimension_decomposition"):
+        yield
+        return
+    old = module.cpu_max_first_dimension_decomposition
+    module.cpu_max_first_dimension_decomposition = rows
+    try:
+        yield
+    finally:
+        module.cpu_max_first_dimension_decomposition = old
+
+
+def _window_backend(options: dict, backward: dict, product_rows: int | None = None) -> Callable:
+    """A ``torch.compile`` backend: inductor with ``options`` and, for the backward graph alone,
+    ``backward`` on top of them and its products decomposed up to ``product_rows`` rows
+    (:func:`_backward_options`). ``torch.compile`` takes one set of options for both graphs; this is
+    inductor's own compile, whose inner compile of the backward graph patches the rest in."""
+    from torch._inductor import config as inductor_config
+    from torch._inductor.compile_fx import compile_fx, compile_fx_inner
+    patch = {k: v for k, v in backward.items() if k != "cpp_wrapper"}
+
+    def inner(gm, example_inputs, **kwargs):
+        if not kwargs.get("is_backward"):
+            return compile_fx_inner(gm, example_inputs, **kwargs)
+        # the C++ wrapper is the inner compile's argument, not an option read there
+        kwargs["cpp_wrapper"] = bool(backward.get("cpp_wrapper", kwargs.get("cpp_wrapper", False)))
+        with inductor_config.patch(patch), _product_rows(product_rows):
+            return compile_fx_inner(gm, example_inputs, **kwargs)
+
+    def backend(gm, example_inputs):
+        return compile_fx(gm, example_inputs, inner_compile=inner, config_patches=options)
+    return backend
+
+
 def one_call_refusal(task: HoverTask, grad: str) -> str | None:
     """Why a compiled one-call BPTT window (:meth:`Stepper.window`) of gradient mode ``grad`` cannot
     run on ``task``, ``None`` where it can: with grad=full through the full model's torch code (off
@@ -218,8 +286,14 @@ def _rerun_on_failed_build(fn: Callable) -> Callable:
     return call
 
 
-def _compile(fn: Callable, dynamic: bool | None, options: dict) -> Callable:
-    """``torch.compile(fn)`` as the stepper runs its graphs (:func:`_rerun_on_failed_build`)."""
+def _compile(fn: Callable, dynamic: bool | None, options: dict, backward: dict | None = None,
+             product_rows: int | None = None) -> Callable:
+    """``torch.compile(fn)`` with inductor's ``options`` as the stepper runs its graphs
+    (:func:`_rerun_on_failed_build`); with ``backward``, a backward graph compiled with those on top
+    and its products decomposed up to ``product_rows`` rows (:func:`_window_backend`)."""
+    if backward:
+        return _rerun_on_failed_build(torch.compile(fn, dynamic=dynamic,
+                                                    backend=_window_backend(options, backward, product_rows)))
     return _rerun_on_failed_build(torch.compile(fn, dynamic=dynamic, options=options))
 
 
@@ -408,8 +482,9 @@ class Stepper:
         state = _one_layout(state)
         key = self._window_key(grad, cost is not None, n)
         if key not in self._windows:
-            self._windows[key] = _compile(self._window_loop, self._dynamic,
-                                          _loop_options(task.device, grad, rows=self._loop_rows(n)))
+            rows = self._loop_rows(n)
+            self._windows[key] = _compile(self._window_loop, self._dynamic, _loop_options(task.device, grad, rows=rows),
+                                          *_backward_options(task.device, rows))
         # the loop's count is a data-dependent size of the stored carries, which inductor compiles
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):
