@@ -799,15 +799,16 @@ def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypat
     with every kernel on one thread (its own torch.compile, keyed by the batch size); larger batches
     and other devices keep inductor's threading, one compile for every size. A window's backward
     loop on the CPU has inductor's C++ wrapper and, at one or two environments, every product of the
-    layers' widths decomposed (the weight gradients' outer products); elsewhere inductor's own."""
+    layers' widths decomposed (the weight gradients' outer products) and its long loops threaded
+    again; elsewhere inductor's own."""
     from quadtorch.tasks import runner
     assert runner._loop_options(torch.device("cpu"), rows=2)["cpp.min_chunk_size"] == runner._CPU_SERIAL_CHUNK
     for device, rows in ((torch.device("cpu"), 3), (torch.device("cpu"), None), (torch.device("cuda"), 1)):
         assert "cpp.min_chunk_size" not in runner._loop_options(device, rows=rows)
     wide = runner._CPU_WINDOW_BACKWARD_PRODUCT_ROWS
     assert runner._backward_options(torch.device("cpu"), 2) == (
-        {"cpp_wrapper": True, "post_grad_fusion_options": {"decompose_mm_pass": {
-            "cpu_max_first_dimension_decomposition": wide}}}, wide)
+        {"cpp_wrapper": True, "cpp.min_chunk_size": runner._CPU_WINDOW_BACKWARD_CHUNK,
+         "post_grad_fusion_options": {"decompose_mm_pass": {"cpu_max_first_dimension_decomposition": wide}}}, wide)
     assert runner._backward_options(torch.device("cpu"), None) == ({"cpp_wrapper": True}, None)
     assert runner._backward_options(torch.device("cuda"), 1) == ({}, None)
     seen = []

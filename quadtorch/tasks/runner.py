@@ -182,8 +182,11 @@ _CPU_WINDOW_BACKWARD_OPTIONS = {"cpp_wrapper": True}
 # the one-call window's backward loop of at most _CPU_SERIAL_ROWS environments: every matrix product
 # of at most this many rows becomes inductor's fused multiply-and-sum loop, the weight gradients'
 # outer products included (their rows are the layers' widths), which inductor then adds to the
-# loop's running sums in the same kernel instead of a BLAS call and a copy of each sum per step
+# loop's running sums in the same kernel instead of a BLAS call and a copy of each sum per step;
+# and unlike the forward loop's (_CPU_SERIAL_CHUNK), the kernels' loops of at least this many
+# iterations run on all threads: the weights' sums then stream through each core's own cache
 _CPU_WINDOW_BACKWARD_PRODUCT_ROWS = 2048
+_CPU_WINDOW_BACKWARD_CHUNK = 4096
 
 
 def _backward_options(device: torch.device, rows: int | None) -> tuple[dict, int | None]:
@@ -196,8 +199,9 @@ def _backward_options(device: torch.device, rows: int | None) -> tuple[dict, int
         return dict(_CPU_WINDOW_BACKWARD_OPTIONS), None
     product_rows = _CPU_WINDOW_BACKWARD_PRODUCT_ROWS
     # the threshold in the options is what the compile cache's key sees (as in _loop_options)
-    return {**_CPU_WINDOW_BACKWARD_OPTIONS, "post_grad_fusion_options": {"decompose_mm_pass": {
-        "cpu_max_first_dimension_decomposition": product_rows}}}, product_rows
+    return {**_CPU_WINDOW_BACKWARD_OPTIONS, "cpp.min_chunk_size": _CPU_WINDOW_BACKWARD_CHUNK,
+            "post_grad_fusion_options": {"decompose_mm_pass": {
+                "cpu_max_first_dimension_decomposition": product_rows}}}, product_rows
 
 
 @contextlib.contextmanager
