@@ -8,7 +8,10 @@ seed) and their own compile of the loop; rounds alternate between them::
     python -m quadtorch.bench.compare_options --loop rollout --envs 1,4 \\
         --a '{"cpp_wrapper": true}' --b default
 
-``default`` leaves the loop to the :class:`~quadtorch.tasks.runner.Stepper`, compiled with its own options.
+``default`` leaves the loop to the :class:`~quadtorch.tasks.runner.Stepper`, compiled with its own options
+(for a one-call window on the CPU: its backward graph with options of its own, in inductor's C++ wrapper;
+a window given options has them in both graphs, its backward in the Python wrapper unless they say
+``cpp_wrapper``, which a window's forward loop cannot compile).
 ``--loop``: ``rollout`` (the policy in the loop, no gradients: ``Stepper.rollout``), ``sim`` (the
 same with the hover command), ``window`` (a BPTT window of gradient mode ``--grad``, forward and
 backward, as one call: ``Stepper.window``, ``algo.loop=block``) or ``step-window`` (the same window

@@ -184,7 +184,7 @@ _CPU_WINDOW_BACKWARD_OPTIONS = {"cpp_wrapper": True}
 # outer products included (their rows are the layers' widths), which inductor then adds to the
 # loop's running sums in the same kernel instead of a BLAS call and a copy of each sum per step;
 # and unlike the forward loop's (_CPU_SERIAL_CHUNK), the kernels' loops of at least this many
-# iterations run on all threads: the weights' sums then stream through each core's own cache
+# iterations (those over a layer's weights) run on all threads, which measured faster there
 _CPU_WINDOW_BACKWARD_PRODUCT_ROWS = 2048
 _CPU_WINDOW_BACKWARD_CHUNK = 4096
 
