@@ -807,9 +807,10 @@ def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypat
         assert "cpp.min_chunk_size" not in runner._loop_options(device, rows=rows)
     wide = runner._CPU_WINDOW_BACKWARD_PRODUCT_ROWS
     assert runner._backward_options(torch.device("cpu"), 2) == (
-        {"cpp_wrapper": True, "cpp.min_chunk_size": runner._CPU_WINDOW_BACKWARD_CHUNK,
+        {**runner._CPU_WINDOW_BACKWARD_OPTIONS, "cpp.min_chunk_size": runner._CPU_WINDOW_BACKWARD_CHUNK,
          "post_grad_fusion_options": {"decompose_mm_pass": {"cpu_max_first_dimension_decomposition": wide}}}, wide)
-    assert runner._backward_options(torch.device("cpu"), None) == ({"cpp_wrapper": True}, None)
+    assert runner._backward_options(torch.device("cpu"), None) == (runner._CPU_WINDOW_BACKWARD_OPTIONS, None)
+    assert runner._CPU_WINDOW_BACKWARD_OPTIONS["cpp_wrapper"]
     assert runner._backward_options(torch.device("cuda"), 1) == ({}, None)
     seen = []
 

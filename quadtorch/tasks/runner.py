@@ -177,8 +177,9 @@ def _loop_options(device: torch.device, grad: str | None = None, rows: int | Non
 # the one-call window's backward loop on the CPU: with inductor's C++ wrapper. Its Python wrapper
 # spends most of a small batch's step allocating the loop's buffers and calling its kernels one by
 # one; the forward loop (torch's while_loop keeping every step's carry) has no C++ wrapper yet in
-# torch 2.13 (docs/benchmarks.md, "Levers measured in session 37")
-_CPU_WINDOW_BACKWARD_OPTIONS = {"cpp_wrapper": True}
+# torch 2.13. The wrapper's code built apart from its kernels: the same speed, a shorter first
+# compile (docs/benchmarks.md, "Levers measured in session 37")
+_CPU_WINDOW_BACKWARD_OPTIONS = {"cpp_wrapper": True, "cpp_wrapper_build_separate": True}
 # the one-call window's backward loop of at most _CPU_SERIAL_ROWS environments: every matrix product
 # of at most this many rows becomes inductor's fused multiply-and-sum loop, the weight gradients'
 # outer products included (their rows are the layers' widths), which inductor then adds to the
