@@ -162,16 +162,27 @@ def _loop_options(device: torch.device, grad: str | None = None, rows: int | Non
         return options
     if rows is not None and rows <= _CPU_SERIAL_ROWS:
         cpu_options = {**cpu_options, "cpp.min_chunk_size": _CPU_SERIAL_CHUNK}
-    try:     # torch 2.13 reads the pass's threshold from its module, not from the options: set it there
-        from torch._inductor.fx_passes import decompose_mem_bound_mm as pass_module
-        if hasattr(pass_module, "cpu_max_first_dimension_decomposition"):
-            # only graphs whose options ask for the pass run it: other compiles are unchanged
-            pass_module.cpu_max_first_dimension_decomposition = _CPU_SMALL_PRODUCT_ROWS
-    except ImportError:      # a torch without the pass ignores the option
-        pass
-    # the threshold in the options is what the compile cache's key sees
-    return {**options, **cpu_options, "post_grad_fusion_options": {
-        "decompose_mm_pass": {"cpu_max_first_dimension_decomposition": _CPU_SMALL_PRODUCT_ROWS}}}
+    # torch 2.13 reads the pass's threshold from its module, not from the options: set it there; only
+    # graphs whose options ask for the pass run it, so other compiles are unchanged
+    if (pass_module := _decompose_pass()) is not None:
+        pass_module.cpu_max_first_dimension_decomposition = _CPU_SMALL_PRODUCT_ROWS
+    return {**options, **cpu_options, **_decompose_options(_CPU_SMALL_PRODUCT_ROWS)}
+
+
+def _decompose_pass():
+    """torch 2.13's module of inductor's product decomposition (``decompose_mm_pass``), which reads its
+    threshold of rows from itself; ``None`` in a torch without it (which ignores the option)."""
+    try:
+        from torch._inductor.fx_passes import decompose_mem_bound_mm as module
+    except ImportError:
+        return None
+    return module if hasattr(module, "cpu_max_first_dimension_decomposition") else None
+
+
+def _decompose_options(rows: int) -> dict:
+    """The inductor options that run the product decomposition up to ``rows`` rows: what the compile
+    cache's key sees of the threshold (the pass itself reads its module's, :func:`_decompose_pass`)."""
+    return {"post_grad_fusion_options": {"decompose_mm_pass": {"cpu_max_first_dimension_decomposition": rows}}}
 
 
 # the one-call window's backward loop on the CPU: with inductor's C++ wrapper. Its Python wrapper
@@ -199,21 +210,16 @@ def _backward_options(device: torch.device, rows: int | None) -> tuple[dict, int
     if rows is None or rows > _CPU_SERIAL_ROWS:
         return dict(_CPU_WINDOW_BACKWARD_OPTIONS), None
     product_rows = _CPU_WINDOW_BACKWARD_PRODUCT_ROWS
-    # the threshold in the options is what the compile cache's key sees (as in _loop_options)
     return {**_CPU_WINDOW_BACKWARD_OPTIONS, "cpp.min_chunk_size": _CPU_WINDOW_BACKWARD_CHUNK,
-            "post_grad_fusion_options": {"decompose_mm_pass": {
-                "cpu_max_first_dimension_decomposition": product_rows}}}, product_rows
+            **_decompose_options(product_rows)}, product_rows
 
 
 @contextlib.contextmanager
 def _product_rows(rows: int | None):
     """While a graph compiles: torch 2.13's product decomposition with its threshold of rows at
     ``rows`` (it reads it from its module, not from the options); ``None``: as it is."""
-    try:
-        from torch._inductor.fx_passes import decompose_mem_bound_mm as module
-    except ImportError:
-        module = None
-    if rows is None or not hasattr(module, "cpu_max_first_dimension_decomposition"):
+    module = _decompose_pass()
+    if rows is None or module is None:
         yield
         return
     old = module.cpu_max_first_dimension_decomposition

@@ -402,8 +402,9 @@ _few_rows = "avx512f" in _cpuinfo_line("flags").split()
 
 
 def few_rows_products() -> bool:
-    """Whether the op multiplies batches of at most :data:`OWN_MAX_ROWS` rows with the library's own
-    products: with oneDNN's products chosen (:func:`use_products`), on a CPU with AVX-512, in float32."""
+    """Whether the op multiplies float32 batches of at most :data:`OWN_MAX_ROWS` rows with the library's
+    own products: with oneDNN's products chosen (:func:`use_products`), on a CPU with AVX-512 (float64
+    keeps BLAS's)."""
     return _onednn and _few_rows
 
 
@@ -419,6 +420,7 @@ def mlp_min_rows(grad: bool = True, dtype: torch.dtype = torch.float32) -> int:
 
 
 def _op_rows(n: int, grad: bool, dtype: torch.dtype) -> bool:
+    """Whether :func:`fused_mlp` takes the op for a batch of ``n`` rows (:func:`mlp_min_rows`)."""
     return n >= mlp_min_rows(grad, dtype) and (grad or not OWN_MAX_ROWS < n < MLP_MIN_ROWS)
 
 
