@@ -888,6 +888,57 @@ def test_window_loop_gives_the_returns_and_gradients_of_single_steps(grad):
     assert any(b.abs().sum() > 0 for b in want_grads)
 
 
+def _fresh_process_caches():
+    """What a new process finds: inductor's and AOTAutograd's caches on disk (a fresh folder), no
+    graph in memory."""
+    from torch._inductor.utils import fresh_cache
+    torch._dynamo.reset()
+    return fresh_cache()
+
+
+def test_compile_caches_key_a_loops_body():
+    """The stepper's backend admits torch's while loop to inductor's FX graph cache
+    (runner._CACHEABLE_OPS): a loop compiled again in a new process comes from the cache, and one
+    whose body differs, its condition and carries the same, is compiled anew, not taken from it."""
+    from torch._dynamo.utils import counters
+    from torch._higher_order_ops.while_loop import while_loop
+    from quadtorch.tasks import runner
+
+    def loop(k):
+        def f(x):
+            return while_loop(lambda i, y: i < 3, lambda i, y: (i + 1, y * k), (torch.zeros((), dtype=torch.int64), x))[1]
+        return torch.compile(f, backend=runner._backend({}))
+    x = torch.rand(5)
+    with _fresh_process_caches():
+        for k, cached in ((2.0, False), (3.0, False), (2.0, True)):
+            torch._dynamo.reset()
+            counters.clear()
+            torch.testing.assert_close(loop(k)(x), x * k ** 3)
+            assert (counters["inductor"]["fxgraph_cache_hit"], counters["inductor"]["fxgraph_cache_miss"]) == (cached, not cached)
+            assert counters["inductor"]["fxgraph_cache_bypass"] == 0
+    torch._dynamo.reset()
+
+
+def test_compiled_window_comes_from_the_compile_caches_bit_for_bit():
+    """BPTT's compiled window step, the surrogate's ``torch.autograd.Function`` inside, is admitted to
+    AOTAutograd's cache (runner._cacheable): compiled again in a new process its forward and backward
+    come from the caches, with the returns and policy gradients of the first compile bit for bit."""
+    from torch._dynamo.utils import counters
+    runs = []
+    with _fresh_process_caches():
+        for _ in range(2):
+            torch._dynamo.reset()
+            counters.clear()
+            compiled, policy, cstepper, cstart, cost = _window_case(compile=True)      # the same seeds
+            _, got = cstepper.window(cstart, 6, compiled.generator, policy, "simple", cost, one_call=False)
+            runs.append((got.detach(), _window_grads(policy, got), dict(counters["aot_autograd"])))
+    torch._dynamo.reset()
+    (ret0, grads0, first), (ret1, grads1, second) = runs
+    assert first.get("autograd_cache_miss") == 1 and not first.get("autograd_cache_bypass")
+    assert second.get("autograd_cache_hit") == 1 and not second.get("autograd_cache_miss")
+    assert torch.equal(ret0, ret1) and all(torch.equal(a, b) for a, b in zip(grads0, grads1))
+
+
 @pytest.mark.parametrize("grad, envs", [("simple", 1), pytest.param("full", 1, marks=pytest.mark.slow),
                                         pytest.param("simple", 4, marks=pytest.mark.slow),
                                         pytest.param("full", 4, marks=pytest.mark.slow)])

@@ -230,25 +230,54 @@ def _product_rows(rows: int | None):
         module.cpu_max_first_dimension_decomposition = old
 
 
-def _window_backend(options: dict, backward: dict, product_rows: int | None = None) -> Callable:
-    """A ``torch.compile`` backend: inductor with ``options`` and, for the backward graph alone,
-    ``backward`` on top of them and its products decomposed up to ``product_rows`` rows
+# the higher-order ops of the stepper's one-call loops: torch 2.13's FX graph cache refuses a graph
+# holding a higher-order op not marked cacheable (all of torch's control flow), though the key it
+# computes pickles the loop's condition and body graphs with the rest
+_CACHEABLE_OPS = ("torch.ops.higher_order.while_loop", "torch.ops.higher_order.while_loop_stack_output")
+
+
+@contextlib.contextmanager
+def _cacheable():
+    """While a graph compiles: torch 2.13's compile caches admit what the stepper's graphs hold.
+    AOTAutograd's cache refuses a graph with a ``torch.autograd.Function`` (the surrogate's, the C++
+    kernel's; opt-in, its forward and backward graphs traced into the key), inductor's FX graph cache
+    one with a while loop (:data:`_CACHEABLE_OPS`); refused, every process traced, lowered and
+    generated every graph anew, the C++ build alone cached (docs/benchmarks.md, "Levers measured in
+    session 38"). Patched for the compile only, so other compiles in the process are unchanged."""
+    from torch._functorch import config as functorch_config
+    from torch._inductor import config as inductor_config
+    marked = {**inductor_config.unsafe_marked_cacheable_functions,
+              **{name: torch.__version__ for name in _CACHEABLE_OPS}}
+    with functorch_config.patch(autograd_cache_allow_custom_autograd_functions=True), \
+            inductor_config.patch(unsafe_marked_cacheable_functions=marked):
+        yield
+
+
+def _backend(options: dict, backward: dict | None = None, product_rows: int | None = None) -> Callable:
+    """The ``torch.compile`` backend of every graph the stepper compiles: inductor with ``options``,
+    its compile caches admitting the graph (:func:`_cacheable`), and, for a backward graph,
+    ``backward`` on top of the options and its products decomposed up to ``product_rows`` rows
     (:func:`_backward_options`). ``torch.compile`` takes one set of options for both graphs; this is
     inductor's own compile, whose inner compile of the backward graph patches the rest in."""
-    from torch._inductor import config as inductor_config
-    from torch._inductor.compile_fx import compile_fx, compile_fx_inner
+    backward = backward or {}
     patch = {k: v for k, v in backward.items() if k != "cpp_wrapper"}
 
     def inner(gm, example_inputs, **kwargs):
-        if not kwargs.get("is_backward"):
-            return compile_fx_inner(gm, example_inputs, **kwargs)
-        # the C++ wrapper is the inner compile's argument, not an option read there
-        kwargs["cpp_wrapper"] = bool(backward.get("cpp_wrapper", kwargs.get("cpp_wrapper", False)))
-        with inductor_config.patch(patch), _product_rows(product_rows):
-            return compile_fx_inner(gm, example_inputs, **kwargs)
+        from torch._inductor import config as inductor_config
+        from torch._inductor.compile_fx import compile_fx_inner
+        # a backward graph may compile at the first backward call, outside the backend's own call
+        with _cacheable():
+            if not backward or not kwargs.get("is_backward"):
+                return compile_fx_inner(gm, example_inputs, **kwargs)
+            # the C++ wrapper is the inner compile's argument, not an option read there
+            kwargs["cpp_wrapper"] = bool(backward.get("cpp_wrapper", kwargs.get("cpp_wrapper", False)))
+            with inductor_config.patch(patch), _product_rows(product_rows):
+                return compile_fx_inner(gm, example_inputs, **kwargs)
 
     def backend(gm, example_inputs):
-        return compile_fx(gm, example_inputs, inner_compile=inner, config_patches=options)
+        from torch._inductor.compile_fx import compile_fx
+        with _cacheable():
+            return compile_fx(gm, example_inputs, inner_compile=inner, config_patches=options)
     return backend
 
 
@@ -300,12 +329,9 @@ def _rerun_on_failed_build(fn: Callable) -> Callable:
 def _compile(fn: Callable, dynamic: bool | None, options: dict, backward: dict | None = None,
              product_rows: int | None = None) -> Callable:
     """``torch.compile(fn)`` with inductor's ``options`` as the stepper runs its graphs
-    (:func:`_rerun_on_failed_build`); with ``backward``, a backward graph compiled with those on top
-    and its products decomposed up to ``product_rows`` rows (:func:`_window_backend`)."""
-    if backward:
-        return _rerun_on_failed_build(torch.compile(fn, dynamic=dynamic,
-                                                    backend=_window_backend(options, backward, product_rows)))
-    return _rerun_on_failed_build(torch.compile(fn, dynamic=dynamic, options=options))
+    (:func:`_rerun_on_failed_build`, :func:`_backend`); with ``backward``, a backward graph compiled
+    with those on top and its products decomposed up to ``product_rows`` rows."""
+    return _rerun_on_failed_build(torch.compile(fn, dynamic=dynamic, backend=_backend(options, backward, product_rows)))
 
 
 class Stepper:
