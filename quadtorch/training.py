@@ -329,6 +329,11 @@ def resume_changes(stored: dict, cfg: DictConfig) -> list[str]:
     if old.get("algo.name") == "bptt":
         old.setdefault("algo.loop", "step")  # stored before the one-call window: one call per step
         old.setdefault("algo.chunk", 1)      # stored before chunks: one compiled call per step
+    for flat in (old, new):                  # the loop as it runs (auto: by device and batch, resolved_loop)
+        if flat.get("algo.name") == "bptt" and flat.get("algo.loop") == "auto":
+            from quadtorch.algorithms.bptt import resolved_loop
+            flat["algo.loop"] = resolved_loop("auto", bool(flat.get("compile")), torch.device(str(flat.get("device"))),
+                                              int(flat.get("num_envs")), int(flat.get("algo.chunk", 1)))
     if "teacher.enabled" in old and "teacher.enabled" in new and "teacher.warm_start.enabled" not in old:
         old["teacher.warm_start.enabled"] = False        # stored before the teacher's warm start
         for key in ("teacher.warm_start.iterations", "teacher.warm_start.lr"):   # (unused when off)
@@ -726,6 +731,7 @@ class Run:
             "algo": cfg.algo.name, "obs": cfg.obs.type, "seed": int(cfg.seed), "num_envs": int(cfg.num_envs),
             "iterations": self.iteration, "env_steps": self.env_steps, "wall_time_s": round(self.wall_time, 3),
             "compile_time_s": round(compile_time, 3),
+            **({"loop": algo.loop} if cfg.algo.name == "bptt" else {}),       # algo.loop as it ran (auto resolved)
             f"{cfg.algo.name}_time_s": round(self.algo_time, 3),
             "final_eval_return": res.mean_return, "success_rate": res.success_rate, "crash_rate": res.crash_rate,
             "final_position_error": res.final_position_error,

@@ -217,6 +217,9 @@ def test_sim_speed_runs_every_mode_and_prints_the_ratios(tmp_path, capsys):
     data = json.loads((tmp_path / "speed.json").read_text())
     assert data[0]["steps"] == 4
     assert data[0]["tcache_count"] == tcache_in_effect()     # what this process runs with, recorded
+    # the loop each cell ran: BPTT's as algo.loop=auto resolves it (eager: one call per step)
+    assert {d["mode"]: d["loop"] for d in data if d["envs"] == 1 and d["mode"] in ("simple", "rollout")} == {
+        "simple": "step", "rollout": "block"}
 
 
 def test_sim_speed_passes_the_bptt_chunk_and_refuses_it_with_the_block_loop(tmp_path, capsys):

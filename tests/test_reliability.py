@@ -92,6 +92,25 @@ def test_a_checkpoint_from_before_the_window_loop_resumes_one_call_per_step_only
     assert resume_changes(stored, load_config(["algo.loop=block"])) == ["algo.loop: 'step' -> 'block'"]
 
 
+def test_algo_loop_auto_counts_on_resume_as_the_loop_it_runs():
+    """`algo.loop=auto` is compared on resume as the loop it runs (compiled on the CPU: the window as
+    one call at one or two environments, else one call per step): a run stored with `step` resumes
+    under `auto` at 100 environments, and at one environment it is refused, naming the loop."""
+    from omegaconf import OmegaConf
+
+    from quadtorch.training import resume_changes
+
+    refused = ["algo.loop: 'step' -> 'block'"]
+    for envs, auto_is in ((100, "step"), (1, "block")):
+        stored = OmegaConf.to_container(load_config([f"num_envs={envs}", "algo.loop=step"]), resolve=True)
+        assert resume_changes(stored, load_config([f"num_envs={envs}"])) == ([] if auto_is == "step" else refused)
+        stored["algo"]["loop"] = "auto"
+        assert resume_changes(stored, load_config([f"num_envs={envs}", "algo.loop=block"])) == (
+            refused if auto_is == "step" else [])
+    stored = OmegaConf.to_container(load_config(["num_envs=1", "compile=false"]), resolve=True)
+    assert resume_changes(stored, load_config(["num_envs=1", "compile=false", "algo.loop=step"])) == []
+
+
 def test_a_checkpoint_from_before_chunks_resumes_one_call_per_step_only():
     """BPTT runs stored before `algo.chunk` ran one compiled call per step: resuming one with chunks
     would change its numbers by rounding, so only algo.chunk=1 is unchanged."""

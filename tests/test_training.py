@@ -174,6 +174,30 @@ def test_bad_values_fail_at_start_naming_the_key(tmp_path, override, key):
     assert str(e.value).startswith(key), str(e.value)
 
 
+def test_algo_loop_auto_runs_the_window_as_one_call_where_that_is_faster():
+    """`algo.loop=auto` (the default) runs BPTT's window as one call compiled on the CPU at one or
+    two environments with one call per step's chunk, else one call per step: eager, at three
+    environments, with chunks, and where the one-call window would be refused (grad=full through the
+    torch code), where `block` itself is refused naming the key."""
+    from quadtorch.algorithms.bptt import BPTT, resolved_loop
+    from quadtorch.dynamics import native
+    from quadtorch.training import build_policy
+
+    def loop(*overrides):
+        cfg = _cfg(*overrides)
+        task = make_task(cfg)
+        return BPTT(cfg, task, build_policy(cfg, task)).loop
+    assert load_config([]).algo.loop == "auto"
+    assert [loop("compile=true", f"num_envs={n}") for n in (1, 2, 3)] == ["block", "block", "step"]
+    assert loop("compile=false", "num_envs=1") == "step"
+    assert loop("compile=true", "num_envs=1", "algo.window=10", "algo.chunk=2") == "step"
+    assert loop("compile=true", "num_envs=1", "algo.loop=step") == "step"
+    with native.using(native.mode()):
+        assert loop("compile=true", "num_envs=1", "native=false", "algo.grad=full") == "step"
+    assert resolved_loop("auto", True, torch.device("cuda"), 1) == "step"
+    assert resolved_loop("block", False, torch.device("cpu"), 100) == "block"
+
+
 @pytest.mark.parametrize("grad", ["algo.grad=full", "algo.grad_full_from=3"])
 def test_block_loop_with_full_gradients_through_the_torch_code_fails_at_start(tmp_path, grad):
     """algo.loop=block compiled with grad=full (from the start or later) needs the C++ kernel's

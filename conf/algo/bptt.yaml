@@ -13,8 +13,9 @@ grad_clip: null         # max global gradient norm; null disables clipping
 boundary:               # auxiliary training cost dt * weight * sum relu(1 - d / margin)^2 of the distances d
   weight: 0.0           # to the world box's faces (not in the evaluation return); 0 disables it
   margin: 0.5           # m
-loop: step              # step: one compiled call per policy step | block: the whole window as one compiled
+loop: auto              # step: one compiled call per policy step | block: the whole window as one compiled
                         # loop, forward and backward (faster at small batches, longer to compile; docs/benchmarks.md)
-chunk: 1                # loop=step, compiled: policy steps per compiled call (must divide the window); above 1 the
+                        # | auto: block where it runs faster (compiled, the CPU, 1-2 envs, chunk 1), else step
+chunk: 1                # loop=step or auto, compiled: policy steps per compiled call (must divide the window); above 1 the
                         # steps are one region compiled once: less overhead per step, a longer compile (docs/benchmarks.md)
 window: null            # BPTT window in policy steps; null = the training episode (task.episode_steps)

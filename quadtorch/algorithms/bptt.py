@@ -12,8 +12,22 @@ from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import ConfigError
 from quadtorch.policies import MLPPolicy
 from quadtorch.tasks import HoverTask, TaskState, copy_state, detach_state
-from quadtorch.tasks.runner import (Stepper, chunk_refusal, episode_generator, later_step_flags, one_call_refusal,
-                                    with_requires_grad)
+from quadtorch.tasks.runner import (Stepper, chunk_refusal, episode_generator, later_step_flags, one_call_faster,
+                                    one_call_refusal, with_requires_grad)
+
+
+LOOPS = ("auto", "step", "block")
+
+
+def resolved_loop(loop: str, compile: bool, device: torch.device, num_envs: int, chunk: int = 1) -> str:
+    """The window loop ``algo.loop`` runs (``step`` or ``block``): ``auto`` is ``block`` for a compiled
+    run of one call per step's chunk (``chunk`` 1) where the window as one call runs faster
+    (:func:`~quadtorch.tasks.runner.one_call_faster`: the CPU, one or two environments), else
+    ``step``. (BPTT also runs ``step`` where ``block`` would be refused: grad=full without the C++
+    kernel's backward.)"""
+    if loop != "auto":
+        return loop
+    return "block" if compile and chunk == 1 and one_call_faster(device, num_envs) else "step"
 
 
 def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key: str = "algo.lr_schedule"):
@@ -77,20 +91,24 @@ class BPTT:
         if not 1 <= self.window:
             raise ConfigError("algo.window", f"must be a positive number of steps, got {self.window}")
         # step: one compiled call per policy step | block: the window as one compiled loop (Stepper.window)
-        self.loop = a.get("loop", "step")
-        if self.loop not in ("step", "block"):
-            raise ConfigError("algo.loop", f"must be 'step' or 'block', got {self.loop!r}")
+        # | auto: block where that runs faster, else step (resolved_loop)
+        loop = a.get("loop", "auto")
+        if loop not in LOOPS:
+            raise ConfigError("algo.loop", f"must be one of {LOOPS}, got {loop!r}")
         # with loop=step, compiled: policy steps per compiled call (1: one call per step)
         self.chunk = a.get("chunk", 1)
         if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
             raise ConfigError("algo.chunk", f"must be a whole number of steps of at least 1, got {self.chunk!r}")
-        if self.chunk > 1 and self.loop != "step":
+        if self.chunk > 1 and loop == "block":
             raise ConfigError("algo.chunk", f"{self.chunk} steps per call needs algo.loop=step (block runs the whole window)")
         if self.window % self.chunk:
             # a shorter last chunk would be compiled once more
             raise ConfigError("algo.chunk", f"must divide the window of {self.window} steps, got {self.chunk}")
         # the gradient modes this run trains with (full too from grad_full_from on)
         self.modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
+        self.loop = resolved_loop(loop, bool(cfg.compile), task.device, task.num_envs, self.chunk)
+        if loop == "auto" and self.loop == "block" and any(one_call_refusal(task, g) for g in self.modes):
+            self.loop = "step"
         if self.loop == "block" and cfg.compile:
             for grad in self.modes:
                 if (why := one_call_refusal(task, grad)) is not None:

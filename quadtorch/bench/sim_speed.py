@@ -19,10 +19,11 @@ compares across machines and days better than steps per second do.
 ``--loop block`` (default) runs ``sim`` and ``rollout`` as one call of ``TaskEnv.rollout`` (all
 steps in one compiled loop, the policy inside: what a gradient-free rollout can cost);
 ``--loop step`` calls the step once per policy step, as PPO and the evaluator do. ``--bptt-loop``
-is the BPTT modes' choice, BPTT's ``algo.loop``: ``step`` (default: ``Stepper.window`` with one
-compiled call per step, the policy inside, as BPTT trains) or ``block`` (the window as one call,
-one compiled loop forward and backward); ``--bptt-chunk K`` with ``step`` runs K steps per compiled
-call, BPTT's ``algo.chunk``.
+is the BPTT modes' choice, BPTT's ``algo.loop``: ``step`` (``Stepper.window`` with one compiled
+call per step, the policy inside), ``block`` (the window as one call, one compiled loop forward and
+backward) or ``auto`` (default: each cell as BPTT's default trains it, ``block`` compiled on the CPU
+at one or two environments, else ``step``; the JSON names the loop each cell ran);
+``--bptt-chunk K`` with ``step`` runs K steps per compiled call, BPTT's ``algo.chunk``.
 
 ``--reference jax.json`` adds a table of each cell as a ratio to the same cell of the authors' JAX
 code, timed on the same machine by ``scripts/jax_reference_speed.py`` (which writes that JSON).
@@ -53,9 +54,10 @@ import time
 
 import torch
 
+from quadtorch.algorithms.bptt import LOOPS, resolved_loop
 from quadtorch.config import compose_task, resolve_device
 from quadtorch.dynamics import native
-from quadtorch.tasks.runner import TaskEnv, later_step_flags, with_requires_grad
+from quadtorch.tasks.runner import TaskEnv, later_step_flags, one_call_refusal, with_requires_grad
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.launch import tcache_in_effect
 from quadtorch.policies import MLPPolicy
@@ -184,6 +186,10 @@ def run_cell(envs: int, mode: str, device: torch.device, dtype: torch.dtype, ste
     policy = None
     if mode != "sim":
         policy = MLPPolicy(task.obs_dim, hidden, task.u_hover).to(device=device, dtype=dtype)
+    if mode in DIFFERENTIABLE_MODES:     # the window's loop as BPTT resolves algo.loop
+        loop = resolved_loop(loop, compile, device, envs, chunk)
+        if loop == "block" and compile and one_call_refusal(task.task, mode) is not None:
+            loop = "step"
     rollout = make_rollout(task, policy, mode, steps, loop, chunk)
     ctx = torch.no_grad() if mode in ("sim", "rollout", "policy") else torch.enable_grad()
     with ctx:
@@ -206,7 +212,7 @@ def run_cell(envs: int, mode: str, device: torch.device, dtype: torch.dtype, ste
                 times.append(time.perf_counter() - s)
     t = statistics.median(times)
     return {"envs": envs, "mode": mode, "steps_per_s": envs * steps / t, "peak_mem_mb": mem,
-            "rollout_s": t, "warmup_s": warm}
+            "rollout_s": t, "warmup_s": warm, "loop": loop}
 
 
 def markdown_table(rows: list[dict], envs: list[int], modes: list[str], machine: str) -> str:
@@ -302,9 +308,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--loop", default="block", choices=("block", "step"),
                     help="sim and rollout: all steps as one call (Stepper.rollout, one compiled loop) or one call "
                          "per step (Stepper.step, what PPO and the evaluator run)")
-    ap.add_argument("--bptt-loop", default="step", choices=("block", "step"),
-                    help="the BPTT modes: one call per step (BPTT's default) or the window as one call "
-                         "(Stepper.window, BPTT's algo.loop=block)")
+    ap.add_argument("--bptt-loop", default="auto", choices=LOOPS,
+                    help="the BPTT modes: one call per step, the window as one call (Stepper.window, BPTT's "
+                         "algo.loop=block) or, as BPTT's default algo.loop=auto, the window as one call compiled on "
+                         "the CPU at one or two environments, else one call per step")
     ap.add_argument("--bptt-chunk", type=int, default=1,
                     help="with --bptt-loop step: policy steps per compiled call (BPTT's algo.chunk; 1: one per step)")
     ap.add_argument("--native", default="auto", choices=("auto", "true", "false"),
@@ -334,8 +341,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         if m not in MODES:
             ap.error(f"--modes: unknown mode {m!r}; choose from {MODES}")
     hidden = [int(x) for x in args.hidden.split(",") if x]
-    if args.bptt_chunk < 1 or (args.bptt_chunk > 1 and args.bptt_loop != "step"):
-        ap.error(f"--bptt-chunk: at least 1, and above 1 only with --bptt-loop step, got {args.bptt_chunk}")
+    if args.bptt_chunk < 1 or (args.bptt_chunk > 1 and args.bptt_loop == "block"):
+        ap.error(f"--bptt-chunk: at least 1, and above 1 only with --bptt-loop step or auto, got {args.bptt_chunk}")
     machine = machine_description(device)
     rows = []
 
@@ -371,7 +378,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             json.dump([dict(r, machine=machine, compile=args.compile, native=native.mode(),
                             products=native.resolved_products(native.products()), steps=args.steps,
                             tcache_count=tcache_in_effect(),
-                            loop=cell_loop(r["mode"]),
+                            loop=r.get("loop", cell_loop(r["mode"])),
                             chunk=cell_chunk(r["mode"]))
                        for r in rows], f, indent=2)
         os.replace(tmp, args.json)

@@ -281,6 +281,15 @@ def _backend(options: dict, backward: dict | None = None, product_rows: int | No
     return backend
 
 
+def one_call_faster(device: torch.device, rows: int) -> bool:
+    """Whether a compiled BPTT window of ``rows`` environments on ``device`` runs faster as one call
+    (:meth:`Stepper.window` with ``one_call``) than as one call per step, what BPTT's
+    ``algo.loop=auto`` asks: on the CPU at most :data:`_CPU_SERIAL_ROWS` environments, the loops
+    compiled for their size (1.4-2.3x per step there; from three on the two within the machine's
+    spread; off the CPU not measured: docs/benchmarks.md, sessions 37 and 38)."""
+    return device.type == "cpu" and rows <= _CPU_SERIAL_ROWS
+
+
 def one_call_refusal(task: HoverTask, grad: str) -> str | None:
     """Why a compiled one-call BPTT window (:meth:`Stepper.window`) of gradient mode ``grad`` cannot
     run on ``task``, ``None`` where it can: with grad=full through the full model's torch code (off
