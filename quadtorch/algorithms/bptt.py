@@ -19,15 +19,15 @@ from quadtorch.tasks.runner import (Stepper, chunk_refusal, episode_generator, l
 LOOPS = ("auto", "step", "block")
 
 
-def resolved_loop(loop: str, compile: bool, device: torch.device, num_envs: int, chunk: int = 1) -> str:
+def resolved_loop(loop: str, compile: bool, device: torch.device, num_envs: int, chunk: int = 1,
+                  refused: bool = False) -> str:
     """The window loop ``algo.loop`` runs (``step`` or ``block``): ``auto`` is ``block`` for a compiled
     run of one call per step's chunk (``chunk`` 1) where the window as one call runs faster
-    (:func:`~quadtorch.tasks.runner.one_call_faster`: the CPU, one or two environments), else
-    ``step``. (BPTT also runs ``step`` where ``block`` would be refused: grad=full without the C++
-    kernel's backward.)"""
+    (:func:`~quadtorch.tasks.runner.one_call_faster`: the CPU, one or two environments) and is not
+    ``refused`` (:func:`~quadtorch.tasks.runner.one_call_refusal`), else ``step``."""
     if loop != "auto":
         return loop
-    return "block" if compile and chunk == 1 and one_call_faster(device, num_envs) else "step"
+    return "block" if compile and chunk == 1 and one_call_faster(device, num_envs) and not refused else "step"
 
 
 def make_lr_lambda(schedule: str, decay_iterations: int, final_ratio: float, key: str = "algo.lr_schedule"):
@@ -106,9 +106,8 @@ class BPTT:
             raise ConfigError("algo.chunk", f"must divide the window of {self.window} steps, got {self.chunk}")
         # the gradient modes this run trains with (full too from grad_full_from on)
         self.modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
-        self.loop = resolved_loop(loop, bool(cfg.compile), task.device, task.num_envs, self.chunk)
-        if loop == "auto" and self.loop == "block" and any(one_call_refusal(task, g) for g in self.modes):
-            self.loop = "step"
+        self.loop = resolved_loop(loop, bool(cfg.compile), task.device, task.num_envs, self.chunk,
+                                  refused=any(one_call_refusal(task, g) for g in self.modes))
         if self.loop == "block" and cfg.compile:
             for grad in self.modes:
                 if (why := one_call_refusal(task, grad)) is not None:

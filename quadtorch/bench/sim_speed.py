@@ -187,9 +187,7 @@ def run_cell(envs: int, mode: str, device: torch.device, dtype: torch.dtype, ste
     if mode != "sim":
         policy = MLPPolicy(task.obs_dim, hidden, task.u_hover).to(device=device, dtype=dtype)
     if mode in DIFFERENTIABLE_MODES:     # the window's loop as BPTT resolves algo.loop
-        loop = resolved_loop(loop, compile, device, envs, chunk)
-        if loop == "block" and compile and one_call_refusal(task.task, mode) is not None:
-            loop = "step"
+        loop = resolved_loop(loop, compile, device, envs, chunk, refused=one_call_refusal(task.task, mode) is not None)
     rollout = make_rollout(task, policy, mode, steps, loop, chunk)
     ctx = torch.no_grad() if mode in ("sim", "rollout", "policy") else torch.enable_grad()
     with ctx:
