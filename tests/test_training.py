@@ -45,6 +45,7 @@ def test_bptt_short_run_learns_and_writes_outputs(tmp_path):
     assert returns[1] > returns[0] + 0.3 and returns[2] > returns[0] + 0.6, f"BPTT did not learn: {returns}"
     assert summary["final_eval_return"] == pytest.approx(returns[-1])
     assert summary["env_steps"] == 20 * 32 * 150
+    assert summary["loop"] == "step"            # algo.loop=auto as it ran (eager: one call per step)
     for key in ("final_eval_return", "success_rate", "crash_rate", "env_steps", "wall_time_s", "algo", "obs",
                 "video_time_s", "export_time_s"):
         assert key in summary

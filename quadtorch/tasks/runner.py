@@ -285,8 +285,8 @@ def one_call_faster(device: torch.device, rows: int) -> bool:
     """Whether a compiled BPTT window of ``rows`` environments on ``device`` runs faster as one call
     (:meth:`Stepper.window` with ``one_call``) than as one call per step, what BPTT's
     ``algo.loop=auto`` asks: on the CPU at most :data:`_CPU_SERIAL_ROWS` environments, the loops
-    compiled for their size (1.4-2.3x per step there; from three on the two within the machine's
-    spread; off the CPU not measured: docs/benchmarks.md, sessions 37 and 38)."""
+    compiled for their size; from three on the two measured alike, off the CPU not measured
+    (docs/benchmarks.md, "Levers measured in session 37" and "... in session 38")."""
     return device.type == "cpu" and rows <= _CPU_SERIAL_ROWS
 
 
