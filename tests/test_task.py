@@ -1,7 +1,9 @@
 """Hover task: reward, termination, truncation, resets, seeding, observations, config errors, rollouts."""
 from __future__ import annotations
 
+import contextlib
 import math
+import unittest.mock
 
 import pytest
 import torch
@@ -800,7 +802,7 @@ def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypat
     and other devices keep inductor's threading, one compile for every size. A window's backward
     loop on the CPU has inductor's C++ wrapper and, at one or two environments, every product of the
     layers' widths decomposed (the weight gradients' outer products) and its long loops threaded
-    again; elsewhere inductor's own."""
+    again; elsewhere inductor's own. Its forward loop has the C++ wrapper too."""
     from quadtorch.tasks import runner
     assert runner._loop_options(torch.device("cpu"), rows=2)["cpp.min_chunk_size"] == runner._CPU_SERIAL_CHUNK
     for device, rows in ((torch.device("cpu"), 3), (torch.device("cpu"), None), (torch.device("cuda"), 1)):
@@ -817,12 +819,13 @@ def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypat
     class Compiled(Exception):
         pass
 
-    def spy(fn, dynamic, options, backward=None, product_rows=None):    # keeps the options; the loop does not run
+    def spy(fn, dynamic, options, backward=None, product_rows=None, forward=None):   # keeps the options; the loop does not run
         seen.append((fn.__name__, options.get("cpp.min_chunk_size")))
         if fn.__name__ == "_window_loop":
             assert backward["cpp_wrapper"] and product_rows == (wide if options.get("cpp.min_chunk_size") else None)
+            assert forward == runner._CPU_WINDOW_BACKWARD_OPTIONS          # the forward loop's C++ wrapper too
         else:
-            assert backward is None
+            assert backward is None and forward is None
 
         def stop(*args):
             raise Compiled
@@ -937,6 +940,53 @@ def test_compiled_window_comes_from_the_compile_caches_bit_for_bit():
     assert first.get("autograd_cache_miss") == 1 and not first.get("autograd_cache_bypass")
     assert second.get("autograd_cache_hit") == 1 and not second.get("autograd_cache_miss")
     assert torch.equal(ret0, ret1) and all(torch.equal(a, b) for a, b in zip(grads0, grads1))
+
+
+def _differentiated_loop(backend):
+    """A compiled loop differentiated through torch's ``while_loop`` autograd, whose forward graph
+    holds the loop that keeps every step's carry (``while_loop_stack_output``); ``n`` steps."""
+    from torch._higher_order_ops.while_loop import while_loop
+
+    def f(x, w, n):
+        def body(i, y, z, s):         # z: a transposed carry, whose steps are kept as they are laid out
+            return i + 1, torch.sin(y * w) + 0.5 * y.flip(0), torch.cos(z) * w[:, None], s + y.sum() + z[0].sum()
+        carry = (torch.zeros((), dtype=torch.int64), x, (2 * x).t(), x.new_zeros(()))
+        i, y, _, s = while_loop(lambda i, *_: i < n, body, carry)
+        return i, y, s
+    return torch.compile(f, backend=backend)
+
+
+def _loop_results(f, x, w, n):
+    x, w = x.clone().requires_grad_(), w.clone().requires_grad_()
+    with torch._dynamo.config.patch(capture_scalar_outputs=True):      # the loop's count sizes the stored carries
+        _, y, s = f(x, w, torch.tensor(n))
+    (y.square().sum() + s).backward()
+    return y.detach(), s.detach(), x.grad, w.grad
+
+
+def test_window_forward_loop_in_the_cpp_wrapper():
+    """On the CPU the one-call window's forward graph is compiled with inductor's C++ wrapper
+    (runner._forward_options), which torch 2.13 refuses for the loop that keeps every step's carry;
+    quadtorch's code generator (quadtorch.utils.inductor_loops) writes it: the loop's values and
+    gradients are those of the eager loop, at several steps and at none (the start's carry kept)."""
+    from torch._inductor.utils import run_and_get_code
+    from quadtorch.tasks import runner
+    assert runner._forward_options(torch.device("cpu")).get("cpp_wrapper") is True
+    torch.manual_seed(0)
+    x, w = torch.randn(6, 3), torch.randn(3)
+    with _fresh_process_caches():
+        plain = _differentiated_loop(runner._backend({}, forward={"cpp_wrapper": True}))
+        with pytest.raises(Exception, match="NYI cpp wrapper for while_loop_stack_output"):
+            with unittest.mock.patch.object(runner.inductor_loops, "stack_output_cpp_wrapper", contextlib.nullcontext):
+                _loop_results(plain, x, w, 4)
+        torch._dynamo.reset()
+        compiled = _differentiated_loop(runner._backend({}, forward={"cpp_wrapper": True}))
+        results, (code, *_) = run_and_get_code(_loop_results, compiled, x, w, 4)
+        assert "aoti_torch_new_tensor_handle" in code and "_steps0" in code     # the generated C++ loop
+        for n, got in ((4, results), (0, _loop_results(compiled, x, w, 0))):
+            for a, b in zip(got, _loop_results(_differentiated_loop("eager"), x, w, n)):
+                torch.testing.assert_close(a, b)
+    torch._dynamo.reset()
 
 
 @pytest.mark.parametrize("grad, envs", [("simple", 1), pytest.param("full", 1, marks=pytest.mark.slow),

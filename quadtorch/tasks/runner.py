@@ -30,6 +30,7 @@ from quadtorch.dynamics import native
 from quadtorch.dynamics.full import GRAD_COMPILE_OPTIONS
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import NonFiniteError
+from quadtorch.utils import inductor_loops
 from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, copy_state, detach_state, map_state, merge_states
 
 
@@ -187,9 +188,8 @@ def _decompose_options(rows: int) -> dict:
 
 # the one-call window's backward loop on the CPU: with inductor's C++ wrapper. Its Python wrapper
 # spends most of a small batch's step allocating the loop's buffers and calling its kernels one by
-# one; the forward loop (torch's while_loop keeping every step's carry) has no C++ wrapper yet in
-# torch 2.13. The wrapper's code built apart from its kernels: the same speed, a shorter first
-# compile (docs/benchmarks.md, "Levers measured in session 37")
+# one. The wrapper's code built apart from its kernels: the same speed, a shorter first compile
+# (docs/benchmarks.md, "Levers measured in session 37")
 _CPU_WINDOW_BACKWARD_OPTIONS = {"cpp_wrapper": True, "cpp_wrapper_build_separate": True}
 # the one-call window's backward loop of at most _CPU_SERIAL_ROWS environments: every matrix product
 # of at most this many rows becomes inductor's fused multiply-and-sum loop, the weight gradients'
@@ -199,6 +199,15 @@ _CPU_WINDOW_BACKWARD_OPTIONS = {"cpp_wrapper": True, "cpp_wrapper_build_separate
 # iterations (those over a layer's weights) run on all threads, which measured faster there
 _CPU_WINDOW_BACKWARD_PRODUCT_ROWS = 2048
 _CPU_WINDOW_BACKWARD_CHUNK = 4096
+
+
+def _forward_options(device: torch.device) -> dict:
+    """Inductor options of a one-call window's forward graph on ``device``, on top of the loop's own
+    (:func:`_loop_options`): on the CPU its backward's C++ wrapper (:data:`_CPU_WINDOW_BACKWARD_OPTIONS`),
+    for the same reason. Torch 2.13 has none for that loop (``while_loop_stack_output``, which keeps
+    every step's carry): quadtorch's (:mod:`quadtorch.utils.inductor_loops`; docs/benchmarks.md,
+    "Levers measured in session 39")."""
+    return dict(_CPU_WINDOW_BACKWARD_OPTIONS) if device.type == "cpu" else {}
 
 
 def _backward_options(device: torch.device, rows: int | None) -> tuple[dict, int | None]:
@@ -237,7 +246,7 @@ _CACHEABLE_OPS = ("torch.ops.higher_order.while_loop", "torch.ops.higher_order.w
 
 
 @contextlib.contextmanager
-def _cacheable():
+def _cacheable(stack_output_cpp: bool = False):
     """While a graph compiles: torch 2.13's compile caches admit what the stepper's graphs hold.
     AOTAutograd's cache refuses a graph with a ``torch.autograd.Function`` (the surrogate's, the C++
     kernel's; opt-in, its forward and backward graphs traced into the key), inductor's FX graph cache
@@ -248,35 +257,46 @@ def _cacheable():
     from torch._inductor import config as inductor_config
     marked = {**inductor_config.unsafe_marked_cacheable_functions,
               **{name: torch.__version__ for name in _CACHEABLE_OPS}}
+    if stack_output_cpp:
+        # the cache keys the marks: a loop whose C++ wrapper this project generates is keyed apart,
+        # by the generator's version
+        marked[_CACHEABLE_OPS[1]] = f"{torch.__version__}+quadtorch-cpp-{inductor_loops.VERSION}"
     with functorch_config.patch(autograd_cache_allow_custom_autograd_functions=True), \
             inductor_config.patch(unsafe_marked_cacheable_functions=marked):
         yield
 
 
-def _backend(options: dict, backward: dict | None = None, product_rows: int | None = None) -> Callable:
+def _backend(options: dict, backward: dict | None = None, product_rows: int | None = None,
+             forward: dict | None = None) -> Callable:
     """The ``torch.compile`` backend of every graph the stepper compiles: inductor with ``options``,
-    its compile caches admitting the graph (:func:`_cacheable`), and, for a backward graph,
-    ``backward`` on top of the options and its products decomposed up to ``product_rows`` rows
-    (:func:`_backward_options`). ``torch.compile`` takes one set of options for both graphs; this is
-    inductor's own compile, whose inner compile of the backward graph patches the rest in."""
-    backward = backward or {}
-    patch = {k: v for k, v in backward.items() if k != "cpp_wrapper"}
+    its compile caches admitting the graph (:func:`_cacheable`); for a backward graph ``backward``
+    on top of the options and its products decomposed up to ``product_rows`` rows
+    (:func:`_backward_options`), for the forward graph of a graph with a backward ``forward``
+    (:func:`_forward_options`). ``torch.compile`` takes one set of options for both graphs; this is
+    inductor's own compile, whose inner compile of each graph patches the rest in. Where
+    ``forward`` asks for the C++ wrapper, it also generates a loop that keeps every step's carry
+    (:mod:`quadtorch.utils.inductor_loops`), which its key in the caches names."""
+    forward, backward = forward or {}, backward or {}
+    stacks = bool(forward.get("cpp_wrapper"))
 
     def inner(gm, example_inputs, **kwargs):
         from torch._inductor import config as inductor_config
         from torch._inductor.compile_fx import compile_fx_inner
+        extra = backward if kwargs.get("is_backward") else forward
         # a backward graph may compile at the first backward call, outside the backend's own call
-        with _cacheable():
-            if not backward or not kwargs.get("is_backward"):
+        with _cacheable(stacks):
+            if not extra:
                 return compile_fx_inner(gm, example_inputs, **kwargs)
             # the C++ wrapper is the inner compile's argument, not an option read there
-            kwargs["cpp_wrapper"] = bool(backward.get("cpp_wrapper", kwargs.get("cpp_wrapper", False)))
-            with inductor_config.patch(patch), _product_rows(product_rows):
+            kwargs["cpp_wrapper"] = bool(extra.get("cpp_wrapper", kwargs.get("cpp_wrapper", False)))
+            with inductor_config.patch({k: v for k, v in extra.items() if k != "cpp_wrapper"}), \
+                    _product_rows(product_rows if extra is backward else None), \
+                    (inductor_loops.stack_output_cpp_wrapper() if kwargs["cpp_wrapper"] else contextlib.nullcontext()):
                 return compile_fx_inner(gm, example_inputs, **kwargs)
 
     def backend(gm, example_inputs):
         from torch._inductor.compile_fx import compile_fx
-        with _cacheable():
+        with _cacheable(stacks):
             return compile_fx(gm, example_inputs, inner_compile=inner, config_patches=options)
     return backend
 
@@ -336,11 +356,13 @@ def _rerun_on_failed_build(fn: Callable) -> Callable:
 
 
 def _compile(fn: Callable, dynamic: bool | None, options: dict, backward: dict | None = None,
-             product_rows: int | None = None) -> Callable:
+             product_rows: int | None = None, forward: dict | None = None) -> Callable:
     """``torch.compile(fn)`` with inductor's ``options`` as the stepper runs its graphs
     (:func:`_rerun_on_failed_build`, :func:`_backend`); with ``backward``, a backward graph compiled
-    with those on top and its products decomposed up to ``product_rows`` rows."""
-    return _rerun_on_failed_build(torch.compile(fn, dynamic=dynamic, backend=_backend(options, backward, product_rows)))
+    with those on top and its products decomposed up to ``product_rows`` rows, with ``forward`` the
+    forward graph of a graph with a backward."""
+    backend = _backend(options, backward, product_rows, forward)
+    return _rerun_on_failed_build(torch.compile(fn, dynamic=dynamic, backend=backend))
 
 
 class Stepper:
@@ -530,7 +552,8 @@ class Stepper:
         if key not in self._windows:
             rows = self._loop_rows(n)
             self._windows[key] = _compile(self._window_loop, self._dynamic, _loop_options(task.device, grad, rows=rows),
-                                          *_backward_options(task.device, rows))
+                                          *_backward_options(task.device, rows),
+                                          forward=_forward_options(task.device))
         # the loop's count is a data-dependent size of the stored carries, which inductor compiles
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):
