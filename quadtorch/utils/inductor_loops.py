@@ -19,10 +19,14 @@ VERSION = "1"
 
 def _codegen_while_loop(self, while_loop, stack_output=False):
     """``CppWrapperCpu.codegen_while_loop`` with ``stack_output`` (the original's otherwise)."""
+    import torch
     from torch._inductor import ir
     from torch._inductor.codegen.wrapper import EnterSubgraphLine, ExitSubgraphLine
-    if not stack_output:
+    try:        # torch's own, where it has one (2.13 refuses the stacking loop at once, before writing a line)
         return _ORIGINAL[0](self, while_loop, stack_output)
+    except NotImplementedError:
+        if not stack_output:
+            raise
     name = while_loop.get_name()
     carried = [buf.codegen_reference() for buf in while_loop.carried_inputs]
     additional = [buf.codegen_reference() for buf in while_loop.additional_inputs]
@@ -47,7 +51,7 @@ def _codegen_while_loop(self, while_loop, stack_output=False):
         flag = cond_result
     else:
         flag = f"{cond_result}_scalar"
-        self.codegen_tensor_item(__import__("torch").bool, cond_result, flag)
+        self.codegen_tensor_item(torch.bool, cond_result, flag)
     self.writeline(f"if (!{flag}) break;")
     self.writeline(ExitSubgraphLine(self))
     self.writeline(EnterSubgraphLine(self, while_loop.body_subgraph.graph))
