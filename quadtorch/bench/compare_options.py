@@ -9,9 +9,10 @@ seed) and their own compile of the loop; rounds alternate between them::
         --a '{"cpp_wrapper": true}' --b default
 
 ``default`` leaves the loop to the :class:`~quadtorch.tasks.runner.Stepper`, compiled with its own options
-(for a one-call window on the CPU: its backward graph with options of its own, in inductor's C++ wrapper;
-a window given options has them in both graphs, its backward in the Python wrapper unless they say
-``cpp_wrapper``, which a window's forward loop cannot compile).
+(for a one-call window on the CPU: both its graphs in inductor's C++ wrapper, the forward loop's written by
+:mod:`quadtorch.utils.inductor_loops`, the backward with options of its own; a window given options has
+them in both graphs through ``torch.compile``, in the Python wrapper unless they say ``cpp_wrapper``,
+which torch 2.13 cannot generate for a window's forward loop).
 ``--loop``: ``rollout`` (the policy in the loop, no gradients: ``Stepper.rollout``), ``sim`` (the
 same with the hover command), ``window`` (a BPTT window of gradient mode ``--grad``, forward and
 backward, as one call: ``Stepper.window``, ``algo.loop=block``) or ``step-window`` (the same window
