@@ -968,7 +968,9 @@ def test_window_forward_loop_in_the_cpp_wrapper():
     """On the CPU the one-call window's forward graph is compiled with inductor's C++ wrapper
     (runner._forward_options), which torch 2.13 refuses for the loop that keeps every step's carry;
     quadtorch's code generator (quadtorch.utils.inductor_loops) writes it: the loop's values and
-    gradients are those of the eager loop, at several steps and at none (the start's carry kept)."""
+    gradients are those of the eager loop, at several steps and at none (the start's carry kept),
+    and the compile caches do not hand its graphs to a compile of the same loop without it."""
+    from torch._dynamo.utils import counters
     from torch._inductor.utils import run_and_get_code
     from quadtorch.tasks import runner
     assert runner._forward_options(torch.device("cpu")).get("cpp_wrapper") is True
@@ -986,6 +988,11 @@ def test_window_forward_loop_in_the_cpp_wrapper():
         for n, got in ((4, results), (0, _loop_results(compiled, x, w, 0))):
             for a, b in zip(got, _loop_results(_differentiated_loop("eager"), x, w, n)):
                 torch.testing.assert_close(a, b)
+        # the caches key the generated loop apart: the same loop without it is not taken from them
+        torch._dynamo.reset()
+        counters.clear()
+        _loop_results(_differentiated_loop(runner._backend({})), x, w, 4)
+        assert counters["aot_autograd"]["autograd_cache_miss"] >= 1 and not counters["aot_autograd"]["autograd_cache_hit"]
     torch._dynamo.reset()
 
 
