@@ -106,12 +106,11 @@ class BPTT:
             raise ConfigError("algo.chunk", f"must divide the window of {self.window} steps, got {self.chunk}")
         # the gradient modes this run trains with (full too from grad_full_from on)
         self.modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
+        refusal = next((why for g in self.modes if (why := one_call_refusal(task, g)) is not None), None)
         self.loop = resolved_loop(loop, bool(cfg.compile), task.device, task.num_envs, self.chunk,
-                                  refused=any(one_call_refusal(task, g) for g in self.modes))
-        if self.loop == "block" and cfg.compile:
-            for grad in self.modes:
-                if (why := one_call_refusal(task, grad)) is not None:
-                    raise ConfigError("algo.loop", f"block: {why}: use one call per step (algo.loop=step)")
+                                  refused=refusal is not None)
+        if self.loop == "block" and cfg.compile and refusal is not None:
+            raise ConfigError("algo.loop", f"block: {refusal}: use one call per step (algo.loop=step)")
         if self.chunk > 1 and cfg.compile and (why := chunk_refusal(task)) is not None:
             raise ConfigError("algo.chunk", f"{self.chunk}: {why}: use one call per step (algo.chunk=1)")
         self.grad_clip = None if a.get("grad_clip") is None else float(a.grad_clip)

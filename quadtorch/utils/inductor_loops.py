@@ -30,8 +30,8 @@ def _codegen_while_loop(self, while_loop, stack_output=False):
     name = while_loop.get_name()
     carried = [buf.codegen_reference() for buf in while_loop.carried_inputs]
     additional = [buf.codegen_reference() for buf in while_loop.additional_inputs]
-    if len(while_loop.outputs) != len(carried):
-        raise NotImplementedError("while_loop_stack_output: one stacked output per carry expected")
+    if len(while_loop.outputs) != len(carried):     # the op's contract: one stacked output per carry
+        raise RuntimeError(f"while_loop_stack_output: {len(while_loop.outputs)} outputs for {len(carried)} carries")
     bool_pred = isinstance(while_loop.cond_subgraph.graph.graph_outputs[0], ir.ShapeAsConstantBuffer)
     cond_result = f"{name}_cond_result"
     self.writeline(f"bool {cond_result};" if bool_pred else f"RAIIAtenTensorHandle {cond_result};")
