@@ -819,13 +819,16 @@ def test_loops_of_one_or_two_environments_compile_their_kernels_serial(monkeypat
     class Compiled(Exception):
         pass
 
-    def spy(fn, dynamic, options, backward=None, product_rows=None, forward=None):   # keeps the options; the loop does not run
+    def spy(fn, dynamic, options, backward=None, product_rows=None, forward=None, frozen=False):   # keeps the options; the loop does not run
         seen.append((fn.__name__, options.get("cpp.min_chunk_size")))
         if fn.__name__ == "_window_loop":
             assert backward["cpp_wrapper"] and product_rows == (wide if options.get("cpp.min_chunk_size") else None)
             assert forward == runner._CPU_WINDOW_BACKWARD_OPTIONS          # the forward loop's C++ wrapper too
+            # the policy's weights frozen in the loop at one or two environments, its backward without in-place buffers
+            assert frozen == bool(options.get("cpp.min_chunk_size"))
+            assert (backward.get("inplace_buffers") is False) == frozen
         else:
-            assert backward is None and forward is None
+            assert backward is None and forward is None and not frozen
 
         def stop(*args):
             raise Compiled
@@ -996,15 +999,18 @@ def test_window_forward_loop_in_the_cpp_wrapper():
     torch._dynamo.reset()
 
 
-@pytest.mark.parametrize("grad, envs", [("simple", 1), pytest.param("full", 1, marks=pytest.mark.slow),
+@pytest.mark.parametrize("grad, envs", [("simple", 1), ("lagged", 1), pytest.param("full", 1, marks=pytest.mark.slow),
                                         pytest.param("simple", 4, marks=pytest.mark.slow),
                                         pytest.param("full", 4, marks=pytest.mark.slow)])
 def test_compiled_window_agrees_with_single_steps(grad, envs):
     """Compiled (inductor), the window's returns and gradients are those of
     single steps to rounding; with ``full`` through the C++ kernel's backward, whose gradients the
-    loop's backward carries from step to step. At one environment the backward loop's products,
-    the weight gradients' outer products among them, are inductor's decomposed ones, in its C++
-    wrapper (runner._backward_options)."""
+    loop's backward carries from step to step. At one environment the backward loop's products
+    are inductor's decomposed ones, in its C++ wrapper (runner._backward_options), and the policy's
+    weights are frozen in the loop, their gradients from one backward pass after it
+    (quadtorch.tasks.frozen_policy; with in-place buffers, inductor got the lagged surrogate's wrong)."""
+    from quadtorch.tasks import runner
+    assert runner.frozen_policy_weights(torch.device("cpu"), envs, MLPPolicy(3, [4], torch.zeros(4))) == (envs <= 2)
     eager, policy, stepper, start, cost = _window_case(compile=False, grad=grad, envs=envs)
     compiled, _, cstepper, cstart, _ = _window_case(compile=True, grad=grad, envs=envs)
     _, want = stepper.window(start, 8, eager.generator, policy, grad, cost)

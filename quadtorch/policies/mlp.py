@@ -82,12 +82,27 @@ class MLPPolicy(nn.Module):
         :func:`~quadtorch.dynamics.native.fused_mlp` allows it, else :meth:`forward`. The same values
         (to float rounding with oneDNN's products), the gradients to float rounding."""
         if torch.compiler.is_compiling() and self.activation == "relu":
-            layers = list(self.net)
-            linears = layers[1 if self._has_inputs else 0::2]         # Linear, ReLU, ..., Linear
-            weights, biases = [m.weight for m in linears], [m.bias for m in linears]
+            weights, biases = self._layers()
             if native.fused_mlp(obs, (*weights, *biases)):
-                return native.mlp_relu(layers[0](obs) if self._has_inputs else obs, weights, biases)
+                return native.mlp_relu(self.net[0](obs) if self._has_inputs else obs, weights, biases)
         return self.net(obs)
+
+    def forward_batched(self, obs: Tensor) -> Tensor:
+        """:meth:`forward` for one large eager batch with gradients: the one-call BPTT window's
+        backward pass over all its steps' observations at once (:mod:`quadtorch.tasks.frozen_policy`).
+        The ReLU layers run as the native library's op where it multiplies with oneDNN's products
+        (:func:`~quadtorch.dynamics.native.batched_mlp`), else :meth:`forward`. The same values and
+        gradients to float rounding."""
+        if self.activation == "relu":
+            weights, biases = self._layers()
+            if native.batched_mlp(obs, (*weights, *biases)):
+                return native.mlp_relu(self.net[0](obs) if self._has_inputs else obs, weights, biases)
+        return self.net(obs)
+
+    def _layers(self) -> tuple[list[Tensor], list[Tensor]]:
+        """The learned layers' weights and biases, in order."""
+        linears = list(self.net)[1 if self._has_inputs else 0::2]         # Linear, ReLU, ..., Linear
+        return [m.weight for m in linears], [m.bias for m in linears]
 
 
 class ExportedPolicy(nn.Module):

@@ -30,7 +30,8 @@ from quadtorch.dynamics import native
 from quadtorch.dynamics.full import GRAD_COMPILE_OPTIONS
 from quadtorch.dynamics.model import DIFFERENTIABLE_MODES
 from quadtorch.errors import NonFiniteError
-from quadtorch.utils import inductor_loops
+from quadtorch.utils import inductor_loops, loop_autograd
+from quadtorch.tasks import frozen_policy
 from quadtorch.tasks.hover import HoverTask, StepOutput, TaskState, copy_state, detach_state, map_state, merge_states
 
 
@@ -210,17 +211,26 @@ def _forward_options(device: torch.device) -> dict:
     return dict(_CPU_WINDOW_BACKWARD_OPTIONS) if device.type == "cpu" else {}
 
 
-def _backward_options(device: torch.device, rows: int | None) -> tuple[dict, int | None]:
+# the backward of a one-call window whose policy's weights are frozen in the loop: without in-place
+# buffers. With them, torch 2.13's inductor computed wrong gradients for the lagged surrogate's
+# window once the frozen weights' gradient carries were gone (its buffer planning; not isolated
+# further), and tests/test_task.py checks every surrogate's window against single steps
+_FROZEN_BACKWARD_OPTIONS = {"inplace_buffers": False}
+
+
+def _backward_options(device: torch.device, rows: int | None, frozen: bool = False) -> tuple[dict, int | None]:
     """Inductor options of a one-call window's backward graph on ``device`` for batches of ``rows``
-    environments (``None``: any), on top of the loop's own (:func:`_loop_options`), and the rows up to
-    which its matrix products are decomposed (``None``: as the loop's)."""
+    environments (``None``: any), its policy's weights ``frozen`` in the loop or not
+    (:func:`frozen_policy_weights`, which holds only where ``rows`` is at most :data:`_CPU_SERIAL_ROWS`),
+    on top of the loop's own (:func:`_loop_options`), and the rows up to which its matrix products are
+    decomposed (``None``: as the loop's)."""
     if device.type != "cpu":
         return {}, None
     if rows is None or rows > _CPU_SERIAL_ROWS:
         return dict(_CPU_WINDOW_BACKWARD_OPTIONS), None
     product_rows = _CPU_WINDOW_BACKWARD_PRODUCT_ROWS
     return {**_CPU_WINDOW_BACKWARD_OPTIONS, "cpp.min_chunk_size": _CPU_WINDOW_BACKWARD_CHUNK,
-            **_decompose_options(product_rows)}, product_rows
+            **_decompose_options(product_rows), **(_FROZEN_BACKWARD_OPTIONS if frozen else {})}, product_rows
 
 
 @contextlib.contextmanager
@@ -246,7 +256,7 @@ _CACHEABLE_OPS = ("torch.ops.higher_order.while_loop", "torch.ops.higher_order.w
 
 
 @contextlib.contextmanager
-def _cacheable(stack_output_cpp: bool = False):
+def _cacheable(stack_output_cpp: bool = False, frozen: bool = False):
     """While a graph compiles: torch 2.13's compile caches admit what the stepper's graphs hold.
     AOTAutograd's cache refuses a graph with a ``torch.autograd.Function`` (the surrogate's, the C++
     kernel's; opt-in, its forward and backward graphs traced into the key), inductor's FX graph cache
@@ -257,6 +267,11 @@ def _cacheable(stack_output_cpp: bool = False):
     from torch._inductor import config as inductor_config
     marked = {**inductor_config.unsafe_marked_cacheable_functions,
               **{name: torch.__version__ for name in _CACHEABLE_OPS}}
+    if frozen:
+        # a loop whose backward this project traces (loop_autograd) is keyed apart, by its version; so
+        # are the backward's own options, which the inner compile patches in after the key is made
+        options = ",".join(f"{k}={v}" for k, v in sorted(_FROZEN_BACKWARD_OPTIONS.items()))
+        marked[_CACHEABLE_OPS[0]] = f"{torch.__version__}+quadtorch-grad-{loop_autograd.VERSION}-{options}"
     if stack_output_cpp:
         # the cache keys the marks: a loop whose C++ wrapper this project generates is keyed apart,
         # by the generator's version
@@ -267,7 +282,7 @@ def _cacheable(stack_output_cpp: bool = False):
 
 
 def _backend(options: dict, backward: dict | None = None, product_rows: int | None = None,
-             forward: dict | None = None) -> Callable:
+             forward: dict | None = None, frozen: bool = False) -> Callable:
     """The ``torch.compile`` backend of every graph the stepper compiles: inductor with ``options``,
     its compile caches admitting the graph (:func:`_cacheable`); for a backward graph ``backward``
     on top of the options and its products decomposed up to ``product_rows`` rows
@@ -275,7 +290,10 @@ def _backend(options: dict, backward: dict | None = None, product_rows: int | No
     (:func:`_forward_options`). ``torch.compile`` takes one set of options for both graphs; this is
     inductor's own compile, whose inner compile of each graph patches the rest in. Where
     ``forward`` asks for the C++ wrapper, it also generates a loop that keeps every step's carry
-    (:mod:`quadtorch.utils.inductor_loops`), which its key in the caches names."""
+    (:mod:`quadtorch.utils.inductor_loops`), which its key in the caches names. With ``frozen`` (a
+    window whose policy's weights are frozen in the loop: :func:`frozen_policy_weights`), a loop's
+    backward is traced without gradients for the loop's inputs that need none
+    (:mod:`quadtorch.utils.loop_autograd`), also named in the key."""
     forward, backward = forward or {}, backward or {}
     stacks = bool(forward.get("cpp_wrapper"))
 
@@ -284,7 +302,7 @@ def _backend(options: dict, backward: dict | None = None, product_rows: int | No
         from torch._inductor.compile_fx import compile_fx_inner
         extra = backward if kwargs.get("is_backward") else forward
         # a backward graph may compile at the first backward call, outside the backend's own call
-        with _cacheable(stacks):
+        with _cacheable(stacks, frozen):
             if not extra:
                 return compile_fx_inner(gm, example_inputs, **kwargs)
             # the C++ wrapper is the inner compile's argument, not an option read there
@@ -296,7 +314,9 @@ def _backend(options: dict, backward: dict | None = None, product_rows: int | No
 
     def backend(gm, example_inputs):
         from torch._inductor.compile_fx import compile_fx
-        with _cacheable(stacks):
+        # the backward is traced here, with the forward
+        with _cacheable(stacks, frozen), \
+                (loop_autograd.frozen_inputs_without_gradient() if frozen else contextlib.nullcontext()):
             return compile_fx(gm, example_inputs, inner_compile=inner, config_patches=options)
     return backend
 
@@ -308,6 +328,23 @@ def one_call_faster(device: torch.device, rows: int) -> bool:
     compiled for their size; from three on the two measured alike, off the CPU not measured
     (docs/benchmarks.md, "Levers measured in session 37" and "... in session 38")."""
     return device.type == "cpu" and rows <= _CPU_SERIAL_ROWS
+
+
+# the one-call window on the CPU of at most this many environments: the policy's weights frozen inside
+# the loop and their gradients from one backward pass over the window after it
+# (:mod:`quadtorch.tasks.frozen_policy`): at one environment the loop's running weight-gradient sums
+# cost more than that pass; at more, the pass's extra products cost more than the sums
+# (docs/benchmarks.md, "Levers measured in session 40")
+_CPU_FROZEN_POLICY_ROWS = 2
+
+
+def frozen_policy_weights(device: torch.device, rows: int, policy) -> bool:
+    """Whether a compiled one-call BPTT window of ``rows`` environments on ``device`` runs ``policy``
+    with its weights frozen in the loop (:data:`_CPU_FROZEN_POLICY_ROWS`): a module with parameters
+    that require grad, where this torch's loop backward can leave the frozen weights out
+    (:func:`quadtorch.utils.loop_autograd.available`)."""
+    return (device.type == "cpu" and rows <= _CPU_FROZEN_POLICY_ROWS and loop_autograd.available()
+            and bool(frozen_policy.trained(policy)[1]))
 
 
 def one_call_refusal(task: HoverTask, grad: str) -> str | None:
@@ -356,12 +393,12 @@ def _rerun_on_failed_build(fn: Callable) -> Callable:
 
 
 def _compile(fn: Callable, dynamic: bool | None, options: dict, backward: dict | None = None,
-             product_rows: int | None = None, forward: dict | None = None) -> Callable:
+             product_rows: int | None = None, forward: dict | None = None, frozen: bool = False) -> Callable:
     """``torch.compile(fn)`` with inductor's ``options`` as the stepper runs its graphs
     (:func:`_rerun_on_failed_build`, :func:`_backend`); with ``backward``, a backward graph compiled
     with those on top and its products decomposed up to ``product_rows`` rows, with ``forward`` the
-    forward graph of a graph with a backward."""
-    backend = _backend(options, backward, product_rows, forward)
+    forward graph of a graph with a backward; ``frozen``: :func:`_backend`'s."""
+    backend = _backend(options, backward, product_rows, forward, frozen)
     return _rerun_on_failed_build(torch.compile(fn, dynamic=dynamic, backend=backend))
 
 
@@ -415,10 +452,10 @@ class Stepper:
         size its own graph unless ``dynamic``)."""
         return n if n <= _CPU_SERIAL_ROWS and self.task.device.type == "cpu" else None
 
-    def _window_key(self, grad: str, cost: bool, n: int) -> tuple:
+    def _window_key(self, grad: str, cost: bool, n: int, frozen: bool) -> tuple:
         """Where :meth:`window` keeps its compiled loop of gradient mode ``grad`` (with a cost or not)
-        for ``n`` environments: one loop per key in ``_windows``."""
-        return grad, cost, self._loop_rows(n)
+        for ``n`` environments, its policy's weights ``frozen`` or not: one loop per key in ``_windows``."""
+        return grad, cost, self._loop_rows(n), frozen
 
     def reset(self, generator: torch.Generator, n: int | None = None, init: str | None = None) -> TaskState:
         return self.task.reset(generator, n, init)
@@ -548,16 +585,18 @@ class Stepper:
             raise ValueError(f"one_call: {why}: use one call per step (one_call=False)")
         draws = self._draws(n, steps, generator)
         state = _one_layout(state)
-        key = self._window_key(grad, cost is not None, n)
+        frozen = frozen_policy_weights(task.device, n, policy)
+        taps = frozen_policy.taps(policy, steps, n, 4, task.obs_dim) if frozen else None
+        key = self._window_key(grad, cost is not None, n, frozen)
         if key not in self._windows:
             rows = self._loop_rows(n)
             self._windows[key] = _compile(self._window_loop, self._dynamic, _loop_options(task.device, grad, rows=rows),
-                                          *_backward_options(task.device, rows),
-                                          forward=_forward_options(task.device))
+                                          *_backward_options(task.device, rows, frozen),
+                                          forward=_forward_options(task.device), frozen=frozen)
         # the loop's count is a data-dependent size of the stored carries, which inductor compiles
         # only with scalar outputs captured
         with torch._dynamo.config.patch(capture_scalar_outputs=True):
-            state, ret, bad = self._windows[key](state, steps, draws, policy, grad, cost)
+            state, ret, bad = self._windows[key](state, steps, draws, policy, grad, cost, taps)
         self._refuse_non_finite(bad)
         return state, ret
 
@@ -638,12 +677,14 @@ class Stepper:
         return (state, obs, ret + torch.where(alive, r, torch.zeros_like(r)), alive & ~(term | trunc),
                 bad | ~torch.isfinite(u).all(-1))
 
-    def _window_loop(self, state: TaskState, steps: int, draws, policy, grad: str, cost):
-        """The loop of :meth:`window` (``torch.compile`` traces it whole)."""
+    def _window_loop(self, state: TaskState, steps: int, draws, policy, grad: str, cost, taps: Tensor | None = None):
+        """The loop of :meth:`window` (``torch.compile`` traces it whole); with ``taps``, the policy's
+        weights frozen in the loop (:mod:`~quadtorch.tasks.frozen_policy`)."""
         task = self.task
         n = state.t.shape[0]
         leaves, tree = tree_flatten(draws)
         obs = task.observe(state)
+        weights = frozen_policy.frozen(policy) if taps is not None else None
         flat, spec = tree_flatten((state, obs))
         # the return carries gradient from its first step: a carry whose start needs no gradient gets none
         carry = (torch.zeros((), dtype=torch.int64, device=obs.device), obs.new_zeros(n).requires_grad_(),
@@ -657,8 +698,10 @@ class Stepper:
             state, obs = tree_unflatten(list(flat), spec)
             at = i.reshape(1)
             noise, obs_rand, wind_rand = tree_unflatten([None if x is None else x.index_select(0, at)[0] for x in leaves], tree)
+            step_policy = policy if taps is None else \
+                functools.partial(frozen_policy.tapped, policy, weights, row=taps.index_select(0, at)[0])
             state, obs, ret, alive, bad = self._window_step(state, obs, ret, alive, bad, noise, obs_rand, wind_rand,
-                                                            policy, grad, cost)
+                                                            step_policy, grad, cost)
             out = [x.clone() for x in tree_flatten((state, obs))[0]]
             return (i + 1, ret, alive, bad, *out)
 

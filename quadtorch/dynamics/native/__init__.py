@@ -439,6 +439,15 @@ def fused_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
             and _usable((x, *params), graph=grad))
 
 
+def batched_mlp(x: Tensor, params: tuple[Tensor, ...]) -> bool:
+    """Whether an eager ReLU MLP of ``params`` on ``x`` ``[N, D]``, with a gradient to its
+    parameters, runs as ``quadtorch::mlp_relu``: where the op multiplies with oneDNN's products
+    (float32), which beat torch's BLAS on the large batches of one backward pass over a whole
+    window's observations (:mod:`quadtorch.tasks.frozen_policy`), on the CPU, the library built."""
+    return (_onednn and x.dtype == torch.float32 and x.dim() == 2 and not torch.compiler.is_compiling()
+            and all(p.dtype == x.dtype for p in params) and _usable((x, *params), graph=True))
+
+
 def mlp_relu(x: Tensor, weights: list[Tensor], biases: list[Tensor]) -> Tensor:
     """``x`` through the layers ``(weights[k], biases[k])``, ReLU between them (nn.Linear's values),
     as the op ``quadtorch::mlp_relu`` with its backward, the products those of :func:`onednn_products`."""
