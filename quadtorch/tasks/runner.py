@@ -543,7 +543,9 @@ class Stepper:
         draws them. Compiled with ``one_call``, the steps run as one call: a ``while_loop`` of the
         same step whose backward is another loop (torch's ``while_loop`` autograd keeps each step's
         carry and recomputes the step's graph in the backward), the random numbers drawn before the
-        loop as :meth:`rollout` draws them. Pass ``state`` with the ``requires_grad`` flags a step's
+        loop as :meth:`rollout` draws them; where :func:`frozen_policy_weights` holds, the policy
+        runs on frozen weights in the loop and their gradients come from one backward pass over the
+        window's observations after it (:mod:`~quadtorch.tasks.frozen_policy`). Pass ``state`` with the ``requires_grad`` flags a step's
         output has (:func:`with_requires_grad`): every step then runs one compiled variant. A
         non-finite action is refused after the window, naming its environments; a compiled one-call
         window that cannot compile (:func:`one_call_refusal`) is refused before it starts.
