@@ -332,9 +332,10 @@ def one_call_faster(device: torch.device, rows: int) -> bool:
 
 # the one-call window on the CPU of at most this many environments: the policy's weights frozen inside
 # the loop and their gradients from one backward pass over the window after it
-# (:mod:`quadtorch.tasks.frozen_policy`): at one environment the loop's running weight-gradient sums
-# cost more than that pass; at more, the pass's extra products cost more than the sums
-# (docs/benchmarks.md, "Levers measured in session 40")
+# (:mod:`quadtorch.tasks.frozen_policy`). At one and two environments the loop's running
+# weight-gradient sums cost more than that pass (docs/benchmarks.md, "Levers measured in session
+# 40"); larger batches were not measured: the pass's products grow with the batch, and recompute the
+# policy's forward, where the sums' cost per step does not grow
 _CPU_FROZEN_POLICY_ROWS = 2
 
 
