@@ -197,6 +197,12 @@ def test_algo_loop_auto_runs_the_window_as_one_call_where_that_is_faster():
         assert loop("compile=true", "num_envs=1", "native=false", "algo.grad=full") == "step"
     assert resolved_loop("auto", True, torch.device("cuda"), 1) == "step"
     assert resolved_loop("block", False, torch.device("cpu"), 100) == "block"
+    # the feature policy's pose inputs (a fixed input layer): the one-call window is refused, naming
+    # the layer; auto runs one call per step
+    features = ("compile=true", "num_envs=1", "obs=features", "policy.geometry.enabled=true")
+    assert loop(*features) == "step"
+    with pytest.raises(ConfigError, match="algo.loop: block: .*policy input layer"):
+        loop(*features, "algo.loop=block")
 
 
 @pytest.mark.parametrize("grad", ["algo.grad=full", "algo.grad_full_from=3"])

@@ -106,7 +106,7 @@ class BPTT:
             raise ConfigError("algo.chunk", f"must divide the window of {self.window} steps, got {self.chunk}")
         # the gradient modes this run trains with (full too from grad_full_from on)
         self.modes = [self.grad_mode] + (["full"] if self.full_from is not None and self.grad_mode != "full" else [])
-        refusal = next((why for g in self.modes if (why := one_call_refusal(task, g)) is not None), None)
+        refusal = next((why for g in self.modes if (why := one_call_refusal(task, g, policy)) is not None), None)
         self.loop = resolved_loop(loop, bool(cfg.compile), task.device, task.num_envs, self.chunk,
                                   refused=refusal is not None)
         if self.loop == "block" and cfg.compile and refusal is not None:

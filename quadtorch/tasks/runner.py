@@ -348,15 +348,21 @@ def frozen_policy_weights(device: torch.device, rows: int, policy) -> bool:
             and bool(frozen_policy.trained(policy)[1]))
 
 
-def one_call_refusal(task: HoverTask, grad: str) -> str | None:
-    """Why a compiled one-call BPTT window (:meth:`Stepper.window`) of gradient mode ``grad`` cannot
-    run on ``task``, ``None`` where it can: with grad=full through the full model's torch code (off
-    the CPU, or ``native=false``) torch 2.13's inductor fails to compile the loop ("both a fallback
-    and a decomp for same op: aten.clamp.default"). A vehicle parameter that requires grad sends the
-    kernel's interval to the torch code too; no trainer of quadtorch does that."""
+def one_call_refusal(task: HoverTask, grad: str, policy=None) -> str | None:
+    """Why a compiled one-call BPTT window (:meth:`Stepper.window`) of gradient mode ``grad`` with
+    ``policy`` cannot run on ``task``, ``None`` where it can: with grad=full through the full model's
+    torch code (off the CPU, or ``native=false``) torch 2.13's inductor fails to compile the loop
+    ("both a fallback and a decomp for same op: aten.clamp.default"); a policy with a fixed input
+    layer (``policy.inputs``: the feature policy's pose inputs, concatenated to the observation) gives
+    the observation's carry a gradient with other strides than its start's, which the backward loop
+    refuses to compile. A vehicle parameter that requires grad sends the kernel's interval to the
+    torch code too; no trainer of quadtorch does that."""
     if grad == "full" and not native.runs_on(task.device, task.dtype):
         return ("a compiled one-call window with grad=full needs the C++ kernel's backward (the CPU, float32/64, "
                 "native auto or true, the kernel built)")
+    if getattr(policy, "inputs", None) is not None:
+        return ("a compiled one-call window does not compile with a policy input layer (policy.geometry: the "
+                "observation's gradient changes its strides from step to step in torch 2.13)")
     return None
 
 
@@ -584,7 +590,7 @@ class Stepper:
                                                    policy, grad, cost, fused=self.compiled)
             self._refuse_non_finite(bad)
             return state, ret
-        if (why := one_call_refusal(task, grad)) is not None:
+        if (why := one_call_refusal(task, grad, policy)) is not None:
             raise ValueError(f"one_call: {why}: use one call per step (one_call=False)")
         draws = self._draws(n, steps, generator)
         state = _one_layout(state)
