@@ -221,16 +221,15 @@ _FROZEN_BACKWARD_OPTIONS = {"inplace_buffers": False}
 def _backward_options(device: torch.device, rows: int | None, frozen: bool = False) -> tuple[dict, int | None]:
     """Inductor options of a one-call window's backward graph on ``device`` for batches of ``rows``
     environments (``None``: any), its policy's weights ``frozen`` in the loop or not
-    (:func:`frozen_policy_weights`, which holds only where ``rows`` is at most :data:`_CPU_SERIAL_ROWS`),
-    on top of the loop's own (:func:`_loop_options`), and the rows up to which its matrix products are
-    decomposed (``None``: as the loop's)."""
+    (:func:`frozen_policy_weights`), on top of the loop's own (:func:`_loop_options`), and the rows up
+    to which its matrix products are decomposed (``None``: as the loop's)."""
     if device.type != "cpu":
         return {}, None
+    options = {**_CPU_WINDOW_BACKWARD_OPTIONS, **(_FROZEN_BACKWARD_OPTIONS if frozen else {})}
     if rows is None or rows > _CPU_SERIAL_ROWS:
-        return dict(_CPU_WINDOW_BACKWARD_OPTIONS), None
+        return options, None
     product_rows = _CPU_WINDOW_BACKWARD_PRODUCT_ROWS
-    return {**_CPU_WINDOW_BACKWARD_OPTIONS, "cpp.min_chunk_size": _CPU_WINDOW_BACKWARD_CHUNK,
-            **_decompose_options(product_rows), **(_FROZEN_BACKWARD_OPTIONS if frozen else {})}, product_rows
+    return {**options, "cpp.min_chunk_size": _CPU_WINDOW_BACKWARD_CHUNK, **_decompose_options(product_rows)}, product_rows
 
 
 @contextlib.contextmanager
@@ -595,7 +594,7 @@ class Stepper:
         draws = self._draws(n, steps, generator)
         state = _one_layout(state)
         frozen = frozen_policy_weights(task.device, n, policy)
-        taps = frozen_policy.taps(policy, steps, n, 4, task.obs_dim) if frozen else None
+        taps = frozen_policy.taps(policy, steps, n, task.u_hover.shape[-1], task.obs_dim) if frozen else None
         key = self._window_key(grad, cost is not None, n, frozen)
         if key not in self._windows:
             rows = self._loop_rows(n)

@@ -17,6 +17,7 @@ carries the forward stacked.
 from __future__ import annotations
 
 import contextlib
+import functools
 import sys
 
 # a marker of this backward for the compile caches' keys: change it when the traced backward changes
@@ -77,6 +78,7 @@ def _backward(ctx, *grads):
             *fill_none_with_masks(final_extra, extra_kept))
 
 
+@functools.cache
 def available() -> bool:
     """Whether this torch has the ``while_loop`` autograd this module replaces (torch 2.13's)."""
     try:
